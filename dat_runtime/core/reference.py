@@ -1,0 +1,110 @@
+"""Reference signals of eq3-4: r_i(k+1) = r_i(k) + v_i(k) + w_i(k),  z_i(k) = h_i r_i(k) + ϑ_i(k).
+
+The known input v_i is a :class:`Schedule`: a sum of windows (constant over [start, stop)) and
+exponentially decaying terms.  Every schedule has a finite total Σ_k v_i(k), so E[r_i(k)] converges
+to r_i* = r_i(0) + Σ_k v_i(k), as Assumption ass2(i) asks.
+
+:class:`ReferenceModel` draws w and ϑ counter-based (DESIGN §3) for any batch of (trial, agent) rows,
+so a single agent (a batch of one) and the simulator produce identical references.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dat_runtime.core import rng
+
+__all__ = ["Window", "Exponential", "Schedule", "input_table", "ReferenceModel"]
+
+
+@dataclass(frozen=True)
+class Window:
+    """v(k) = value for start ≤ k < stop."""
+
+    value: float
+    start: int
+    stop: int
+
+    def values(self, k: NDArray[np.int64]) -> NDArray[np.float64]:
+        return np.where((k >= self.start) & (k < self.stop), self.value, 0.0)
+
+    def total(self) -> float:
+        return self.value * max(self.stop - self.start, 0)
+
+
+@dataclass(frozen=True)
+class Exponential:
+    """v(k) = amplitude · rate^(k − start) for k ≥ start, with 0 ≤ rate < 1."""
+
+    amplitude: float
+    rate: float
+    start: int = 0
+
+    def values(self, k: NDArray[np.int64]) -> NDArray[np.float64]:
+        steps = np.maximum(k - self.start, 0).astype(np.float64)
+        return np.where(k >= self.start, self.amplitude * self.rate**steps, 0.0)
+
+    def total(self) -> float:
+        return self.amplitude / (1.0 - self.rate)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A known input schedule v_i: the sum of its terms (no terms: v_i = 0)."""
+
+    terms: tuple[Window | Exponential, ...] = ()
+
+    def values(self, k: ArrayLike) -> NDArray[np.float64]:
+        k = np.asarray(k, dtype=np.int64)
+        out = np.zeros(k.shape)
+        for term in self.terms:
+            out += term.values(k)
+        return out
+
+    def total(self) -> float:
+        return float(sum(term.total() for term in self.terms))
+
+
+def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:
+    """v_i(k) for k in [k0, k1) and every agent i, shape (k1 − k0, N); shared schedules computed once."""
+    out = np.zeros((k1 - k0, len(schedules)))
+    k = np.arange(k0, k1)
+    groups: dict[Schedule, list[int]] = {}
+    for i, s in enumerate(schedules):
+        groups.setdefault(s, []).append(i)
+    for s, agents in groups.items():
+        if s.terms:
+            out[:, agents] = s.values(k)[:, None]
+    return out
+
+
+class ReferenceModel:
+    """The true references and measurements of a batch of (trial, agent) rows (eq3-4)."""
+
+    def __init__(
+        self,
+        seed: int,
+        trial: NDArray[np.int64],
+        agent: NDArray[np.int64],
+        r0: NDArray[np.float64],
+        h: NDArray[np.float64],
+        phi: NDArray[np.float64],
+        psi: NDArray[np.float64],
+    ) -> None:
+        self.r = np.array(r0, dtype=np.float64)
+        self._h = h
+        self._sd_w = np.sqrt(phi)
+        self._sd_v = np.sqrt(psi)
+        self._key_w = rng.stream_key(seed, trial, rng.Channel.PROCESS_NOISE, agent)
+        self._key_v = rng.stream_key(seed, trial, rng.Channel.MEASUREMENT_NOISE, agent)
+
+    def measure(self, k: int) -> NDArray[np.float64]:
+        """z(k) = h r(k) + ϑ(k), ϑ(k) ~ N(0, ψ)  (eq3-4)."""
+        return self._h * self.r + self._sd_v * rng.normal(self._key_v, k)
+
+    def advance(self, k: int, v_k: NDArray[np.float64]) -> None:
+        """r(k+1) = r(k) + v(k) + w(k), w(k) ~ N(0, φ)  (eq3-4)."""
+        self.r += v_k + self._sd_w * rng.normal(self._key_w, k)

@@ -1,0 +1,85 @@
+"""Counter-based random draws: every draw is a pure function of (seed, trial, channel, ids, step).
+
+DESIGN §3: packet drops θ_ij(m) and noise draws w_i(k), ϑ_i(k) are not taken from a shared
+sequential stream.  Each value is a hash of its coordinates, so an agent process, the in-process
+network and the vectorised simulator compute the same θ and the same noise without talking.
+
+The hash is the SplitMix64 finaliser (Steele, Lea & Flood, "Fast splittable pseudorandom number
+generators", OOPSLA 2014) applied to ``key + step * GAMMA``, where ``key`` is itself a SplitMix64
+chain over (seed, trial, channel, id...).  This is SplitMix64 run as a counter-based generator with
+one stream per key.  Everything is vectorised over numpy ``uint64`` arrays (wrap-around arithmetic is
+the intent).
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "Channel",
+    "stream_key",
+    "bits",
+    "uniform",
+    "normal",
+]
+
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+_TWO_M53 = 2.0**-53
+
+
+class Channel(enum.IntEnum):
+    """Independent random channels.  The numbers are part of the reproducibility contract."""
+
+    DROP_LINK = 1  # θ_ij(m), one draw per undirected link (per-link drop model)
+    DROP_DIRECTION = 2  # θ_ij(m), one draw per receiver i and sender j (per-direction model)
+    PROCESS_NOISE = 3  # w_i(k) of eq3-4
+    MEASUREMENT_NOISE = 4  # ϑ_i(k) of eq3-4
+    BURST_STATE = 5  # Gilbert–Elliott channel state transitions (beyond the paper)
+
+
+def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """SplitMix64 finaliser, in place on a fresh array."""
+    z ^= z >> _S30
+    z *= _M1
+    z ^= z >> _S27
+    z *= _M2
+    z ^= z >> _S31
+    return z
+
+
+def stream_key(seed: int, trial: ArrayLike, channel: int, *ids: ArrayLike) -> NDArray[np.uint64]:
+    """Key of the stream for (seed, trial, channel, ids...), broadcast over array arguments."""
+    with np.errstate(over="ignore"):
+        key = _mix(np.asarray(seed, dtype=np.uint64) * _GAMMA + _GAMMA)
+        for part in (trial, channel, *ids):
+            key = _mix(np.asarray(key ^ (np.asarray(part, dtype=np.uint64) + np.uint64(1)) * _GAMMA))
+    return np.asarray(key, dtype=np.uint64)
+
+
+def bits(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.uint64]:
+    """64 random bits for each key at ``step`` (broadcast)."""
+    with np.errstate(over="ignore"):
+        z = np.asarray(key, dtype=np.uint64) + np.asarray(step, dtype=np.uint64) * _GAMMA
+        return _mix(np.array(z, dtype=np.uint64, copy=True))
+
+
+def uniform(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.float64]:
+    """Uniform draws in [0, 1) with 53 random bits."""
+    return (bits(key, step) >> _S11).astype(np.float64) * _TWO_M53
+
+
+def normal(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.float64]:
+    """Standard normal draws (Box–Muller on two counter draws: counters 2·step and 2·step + 1)."""
+    step2 = np.asarray(step, dtype=np.uint64) * np.uint64(2)
+    u1 = ((bits(key, step2) >> _S11).astype(np.float64) + 0.5) * _TWO_M53  # in (0, 1)
+    u2 = (bits(key, step2 + np.uint64(1)) >> _S11).astype(np.float64) * _TWO_M53
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)

@@ -1,0 +1,179 @@
+"""The vectorised simulator: the core's equations over all agents and all Monte Carlo trials at once.
+
+State arrays have one row per (trial, agent) — row ``t·N + i`` — and one column per stage.  The
+consensus term Σ_j θ_ij(m) a_ij (x̂_i − x̂_j) is a sparse product: each step keeps only the delivered
+directed links of every trial (θ = 1) in one block-diagonal CSR matrix W(m), so the work is
+proportional to the links that actually carry a packet, and no dense N×N matrix is ever formed.
+
+The per-step order and every equation are those of :class:`dat_runtime.core.agent.AgentCore`
+(DESIGN §2); the drop and noise draws are the same counter-based values (DESIGN §3), so trial 0 of a
+run equals the per-agent network with the same seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from dat_runtime.core import drops
+from dat_runtime.core.algorithm import decide, predict_reference, predict_state
+from dat_runtime.core.delay import DelayLine
+from dat_runtime.core.kalman import kalman_step
+from dat_runtime.core.params import Mode, Params
+from dat_runtime.core.reference import ReferenceModel, input_table
+
+__all__ = ["SimResult", "simulate"]
+
+_CHUNK = 256  # steps of the input schedule tabulated at a time
+
+
+@dataclass
+class SimResult:
+    """Records of every step: arrays (T, M, N); ``stages`` (T, M, N, n) when asked for."""
+
+    x: NDArray[np.float64] | None  # x_i^n(k)
+    r: NDArray[np.float64] | None  # r_i(k)
+    r_hat: NDArray[np.float64] | None  # reference estimate used at step k
+    stages: NDArray[np.float64] | None
+    final_x: NDArray[np.float64]  # (M, N, n) x(T)
+
+
+class _DeliveredLinks:
+    """W(m): the block-diagonal adjacency of the delivered directed links of every trial."""
+
+    def __init__(self, params: Params, trials: int, seed: int) -> None:
+        n, edges = params.n_agents, params.edges
+        e_idx = np.arange(len(edges))
+        rows = np.concatenate([edges[:, 0], edges[:, 1]])  # receiver i
+        cols = np.concatenate([edges[:, 1], edges[:, 0]])  # sender j
+        eid = np.concatenate([e_idx, e_idx])
+        order = np.lexsort((cols, rows))
+        rows, cols, self._edge = rows[order], cols[order], eid[order]
+        nnz = len(rows)
+        base_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+        t = np.arange(trials)
+        self._indices = (cols[None, :] + (t * n)[:, None]).ravel()
+        self._indptr = np.concatenate(
+            [(base_indptr[:-1][None, :] + (t * nnz)[:, None]).ravel(), [trials * nnz]]
+        )
+        self._shape = (trials * n, trials * n)
+        self._model = params.drop_model
+        tt = t[:, None]
+        if self._model == "per-link":
+            self._keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
+            self._p = params.drop_prob
+        else:
+            self._keys = drops.link_keys(seed, tt, rows[None, :], cols[None, :], "per-direction")
+            self._p = params.drop_prob[self._edge]
+        self._cs = np.zeros(trials * nnz + 1, dtype=np.int64)
+        self._ones = np.ones(trials * nnz)
+
+    def at(self, m: int) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
+        """(W(m), d̃(m)): delivered adjacency and delivered degrees (a_ij = 1)."""
+        theta = drops.delivered(self._keys, self._p, m)
+        if self._model == "per-link":
+            theta = theta[:, self._edge]  # both directions of a link share one draw
+        mask = theta.ravel()
+        np.cumsum(mask, out=self._cs[1:])
+        indptr = self._cs[self._indptr]
+        indices = self._indices[mask]
+        w = sp.csr_matrix((self._ones[: indices.size], indices, indptr), shape=self._shape)
+        return w, np.diff(indptr).astype(np.float64)
+
+
+def simulate(
+    params: Params,
+    *,
+    trials: int,
+    steps: int,
+    seed: int,
+    mode: Mode = Mode.FULL,
+    record: bool = True,
+    all_stages: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> SimResult:
+    """Run M = ``trials`` Monte Carlo trials of the algorithm for T = ``steps`` steps."""
+    n_agents, n, tau = params.n_agents, params.stages, params.tau
+    rows = trials * n_agents
+    trial_of = np.repeat(np.arange(trials), n_agents)
+    agent_of = np.tile(np.arange(n_agents), trials)
+
+    def per_row(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.tile(np.asarray(a, dtype=np.float64), (trials,) + (1,) * (np.ndim(a) - 1))
+
+    h, phi, psi = per_row(params.h), per_row(params.phi), per_row(params.psi)
+    x = per_row(params.x0)
+    x_hat1 = per_row(params.x_hat0)
+    r_hat, p_kf = per_row(params.r_hat0), per_row(params.p0)
+    r_pred1 = per_row(params.r_pred0)
+    line = DelayLine(tau, (rows, n)) if tau > 0 else None
+    ref = ReferenceModel(seed, trial_of, agent_of, per_row(params.r0), h, phi, psi)
+    links = _DeliveredLinks(params, trials, seed)
+    use_kf, use_pred = mode.uses_kalman, mode.uses_predictor and tau > 0
+
+    rec_x = np.empty((steps, rows)) if record else None
+    rec_r = np.empty((steps, rows)) if record else None
+    rec_rh = np.empty((steps, rows)) if record else None
+    rec_st = np.empty((steps, rows, n)) if record and all_stages else None
+
+    x_out = np.empty_like(x)
+    u_new = np.empty_like(x)
+    report_every = max(1, steps // 100)
+    v_tab = np.zeros((0, n_agents))
+    k_tab = 0
+    for m in range(steps):
+        if m + tau >= k_tab + len(v_tab):  # tabulate v(k) for k in [m − 1, m + CHUNK + τ)
+            k_tab = max(m - 1, 0)
+            v_tab = input_table(list(params.inputs), k_tab, m + _CHUNK + tau + 1)
+
+        def v(k: int) -> NDArray[np.float64]:
+            return np.tile(v_tab[k - k_tab], trials)
+
+        z = ref.measure(m)
+        if not use_kf:
+            r_est = z / h
+        elif m >= 1:
+            r_hat, p_kf, _ = kalman_step(r_hat, p_kf, v(m - 1), z, phi, psi, h)  # eq4-4
+            r_est = r_hat
+        else:
+            r_est = r_hat  # r̂(0): the configured initial estimate
+        if use_pred:
+            r_pred1 = predict_reference(r_pred1, r_est, v(m), params.k_r)
+            ahead_v = v_tab[m + 1 - k_tab : m + tau - k_tab].sum(axis=0)
+            r_out = r_pred1 + np.tile(ahead_v, trials)  # eq4-3 for r̂(m+τ|m)
+            predict_state(x_hat1, x, line.applied, params.k_x, out=x_hat1)  # eq4-2
+            np.add(x_hat1, line.ahead_sum, out=x_out)  # eq4-3: x̂(m+τ|m)
+        else:
+            r_out = r_est
+            np.copyto(x_out, x)
+        if record:
+            rec_x[m] = x[:, -1]
+            rec_r[m] = ref.r
+            rec_rh[m] = r_est
+            if rec_st is not None:
+                rec_st[m] = x
+        w, deg = links.at(m)
+        cons = w @ x_out  # Σ_j θ_ij x̂_j
+        np.multiply(x_out, deg[:, None], out=u_new)
+        np.subtract(u_new, cons, out=cons)  # Σ_j θ_ij (x̂_i − x̂_j)
+        decide(x_out, r_out, cons, params.eps, params.alpha, out=u_new)  # eq4-1
+        if line is None:
+            x += u_new
+        else:
+            x += line.applied  # eq4-5
+            line.push(u_new)
+        ref.advance(m, v(m))
+        if progress is not None and (m + 1) % report_every == 0:
+            progress(m + 1)
+
+    def shaped(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+        return None if a is None else a.reshape(steps, trials, n_agents, *a.shape[2:])
+
+    return SimResult(
+        x=shaped(rec_x), r=shaped(rec_r), r_hat=shaped(rec_rh), stages=shaped(rec_st),
+        final_x=x.reshape(trials, n_agents, n),
+    )
