@@ -1,4 +1,4 @@
-"""The vectorised simulator: the core's equations over all agents and all Monte Carlo trials at once.
+"""The vectorised simulator: the core's equations over all agents and Monte Carlo trials at once.
 
 State arrays have one row per (trial, agent) — row ``t·N + i`` — and one column per stage.  The
 consensus term Σ_j θ_ij(m) a_ij (x̂_i − x̂_j) is a sparse product: each step keeps only the delivered
@@ -130,8 +130,8 @@ def simulate(
             k_tab = max(m - 1, 0)
             v_tab = input_table(list(params.inputs), k_tab, m + _CHUNK + tau + 1)
 
-        def v(k: int) -> NDArray[np.float64]:
-            return np.tile(v_tab[k - k_tab], trials)
+        def v(k: int, tab: NDArray[np.float64] = v_tab, k0: int = k_tab) -> NDArray[np.float64]:
+            return np.tile(tab[k - k0], trials)
 
         z = ref.measure(m)
         if not use_kf:
@@ -174,6 +174,9 @@ def simulate(
         return None if a is None else a.reshape(steps, trials, n_agents, *a.shape[2:])
 
     return SimResult(
-        x=shaped(rec_x), r=shaped(rec_r), r_hat=shaped(rec_rh), stages=shaped(rec_st),
+        x=shaped(rec_x),
+        r=shaped(rec_r),
+        r_hat=shaped(rec_rh),
+        stages=shaped(rec_st),
         final_x=x.reshape(trials, n_agents, n),
     )

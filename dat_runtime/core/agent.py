@@ -37,7 +37,10 @@ class AgentCore:
         self.x_hat1 = params.x_hat0[i].astype(np.float64).copy()  # x̂_i(m|m−1)
         self.r_pred1 = float(params.r_pred0[i])  # r̂_i(m|m−1)
         self.kf = ScalarKalman(
-            float(params.r_hat0[i]), float(params.p0[i]), self._h, float(params.phi[i]),
+            float(params.r_hat0[i]),
+            float(params.p0[i]),
+            self._h,
+            float(params.phi[i]),
             float(params.psi[i]),
         )
         self.line = DelayLine(params.tau, (params.stages,)) if params.tau > 0 else None

@@ -9,12 +9,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["predict_state", "predict_reference", "decide"]
+__all__ = ["decide", "predict_reference", "predict_state"]
 
 Array = NDArray[np.float64]
 
 
-def predict_state(x_hat1: Array, x: Array, u_now: Array, k_x: float, out: Array | None = None) -> Array:
+def predict_state(
+    x_hat1: Array, x: Array, u_now: Array, k_x: float, out: Array | None = None
+) -> Array:
     """eq4-2 (with k−τ → m, as eq5-2): x̂(m+1|m) = x̂(m|m−1) + k_x (x(m) − x̂(m|m−1)) + u(m)."""
     gain = np.subtract(x, x_hat1)
     gain *= k_x

@@ -21,7 +21,7 @@ from dat_runtime.core import rng
 
 DropModel = Literal["per-link", "per-direction"]
 
-__all__ = ["DropModel", "link_keys", "delivered"]
+__all__ = ["DropModel", "delivered", "link_keys"]
 
 
 def link_keys(

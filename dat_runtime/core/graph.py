@@ -13,18 +13,18 @@ from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
 
 __all__ = [
+    "algebraic_connectivity",
+    "complete",
+    "erdos_renyi",
+    "expected_degrees",
+    "expected_laplacian",
+    "geometric",
+    "grid",
+    "is_connected",
     "normalise_edges",
     "path",
     "ring",
     "star",
-    "complete",
-    "grid",
-    "erdos_renyi",
-    "geometric",
-    "is_connected",
-    "expected_laplacian",
-    "expected_degrees",
-    "algebraic_connectivity",
 ]
 
 Edges = NDArray[np.int64]
@@ -120,7 +120,7 @@ def expected_laplacian(
 
 
 def algebraic_connectivity(laplacian: sp.csr_matrix) -> float:
-    """λ2(L̄), the second-smallest eigenvalue (dense below 2,000 agents, sparse shift-invert above)."""
+    """λ2(L̄), second-smallest eigenvalue: dense up to 2,000 agents, else sparse shift-invert."""
     n = laplacian.shape[0]
     if n <= 2000:
         return float(np.linalg.eigvalsh(laplacian.toarray())[1])

@@ -2,7 +2,7 @@
 
 Two implementations of the same equations:
 
-- :class:`ScalarKalman` — one agent, built on filterpy's ``KalmanFilter`` (what an agent process runs);
+- :class:`ScalarKalman` — one agent, on filterpy's ``KalmanFilter`` (what an agent process runs);
 - :func:`kalman_step` — all agents and trials at once in numpy (what the simulator runs).
 
 Tests hold them equal step by step.  Time convention (DESIGN §2): r̂_i(0), p_i(0) are the configured

@@ -50,12 +50,14 @@ def run_network(
         for i in range(n_agents)
     ]
     trace = Trace(
-        x=np.empty((steps, n_agents)), r=np.empty((steps, n_agents)),
+        x=np.empty((steps, n_agents)),
+        r=np.empty((steps, n_agents)),
         r_hat=np.empty((steps, n_agents)),
         stages=np.empty((steps, n_agents, params.stages)) if all_stages else None,
     )
     for m in range(steps):
-        published = [a.predict(m, float(s.measure(m)[0])) for a, s in zip(agents, sensors)]
+        pairs = zip(agents, sensors, strict=True)
+        published = [a.predict(m, float(s.measure(m)[0])) for a, s in pairs]
         for i, a in enumerate(agents):
             trace.x[m, i] = a.x[-1]
             trace.r[m, i] = sensors[i].r[0]
@@ -63,7 +65,9 @@ def run_network(
             if trace.stages is not None:
                 trace.stages[m, i] = a.x
         for i, a in enumerate(agents):
-            inbox = {j: published[j] if drops.delivered(key, p, m) else None for j, p, key in links[i]}
+            inbox = {
+                j: published[j] if drops.delivered(key, p, m) else None for j, p, key in links[i]
+            }
             a.decide_and_apply(m, inbox)
         for i, s in enumerate(sensors):
             s.advance(m, params.inputs[i].values(np.array([m])))

@@ -18,7 +18,7 @@ from dat_runtime.core.reference import Schedule
 __all__ = ["Mode", "Params"]
 
 
-class Mode(str, enum.Enum):
+class Mode(enum.StrEnum):
     """What an agent decides from (Sec. sim of the paper and its ablations)."""
 
     FULL = "full"  # Kalman filter + state and reference predictors: the paper's algorithm

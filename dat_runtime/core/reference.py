@@ -4,8 +4,8 @@ The known input v_i is a :class:`Schedule`: a sum of windows (constant over [sta
 exponentially decaying terms.  Every schedule has a finite total Σ_k v_i(k), so E[r_i(k)] converges
 to r_i* = r_i(0) + Σ_k v_i(k), as Assumption ass2(i) asks.
 
-:class:`ReferenceModel` draws w and ϑ counter-based (DESIGN §3) for any batch of (trial, agent) rows,
-so a single agent (a batch of one) and the simulator produce identical references.
+:class:`ReferenceModel` draws w and ϑ counter-based (DESIGN §3) for any batch of (trial, agent)
+rows, so a single agent (a batch of one) and the simulator produce identical references.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dat_runtime.core import rng
 
-__all__ = ["Window", "Exponential", "Schedule", "input_table", "ReferenceModel"]
+__all__ = ["Exponential", "ReferenceModel", "Schedule", "Window", "input_table"]
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class Schedule:
 
 
 def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:
-    """v_i(k) for k in [k0, k1) and every agent i, shape (k1 − k0, N); shared schedules computed once."""
+    """v_i(k) for k in [k0, k1) and every agent i, shape (k1 − k0, N); shared schedules once."""
     out = np.zeros((k1 - k0, len(schedules)))
     k = np.arange(k0, k1)
     groups: dict[Schedule, list[int]] = {}

@@ -7,8 +7,8 @@ network and the vectorised simulator compute the same θ and the same noise with
 The hash is the SplitMix64 finaliser (Steele, Lea & Flood, "Fast splittable pseudorandom number
 generators", OOPSLA 2014) applied to ``key + step * GAMMA``, where ``key`` is itself a SplitMix64
 chain over (seed, trial, channel, id...).  This is SplitMix64 run as a counter-based generator with
-one stream per key.  Everything is vectorised over numpy ``uint64`` arrays (wrap-around arithmetic is
-the intent).
+one stream per key.  Everything is vectorised over numpy ``uint64`` arrays (wrap-around arithmetic
+is the intent).
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "Channel",
-    "stream_key",
     "bits",
-    "uniform",
     "normal",
+    "stream_key",
+    "uniform",
 ]
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
@@ -61,7 +61,9 @@ def stream_key(seed: int, trial: ArrayLike, channel: int, *ids: ArrayLike) -> ND
     with np.errstate(over="ignore"):
         key = _mix(np.asarray(seed, dtype=np.uint64) * _GAMMA + _GAMMA)
         for part in (trial, channel, *ids):
-            key = _mix(np.asarray(key ^ (np.asarray(part, dtype=np.uint64) + np.uint64(1)) * _GAMMA))
+            key = _mix(
+                np.asarray(key ^ (np.asarray(part, dtype=np.uint64) + np.uint64(1)) * _GAMMA)
+            )
     return np.asarray(key, dtype=np.uint64)
 
 

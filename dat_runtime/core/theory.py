@@ -15,7 +15,7 @@ from scipy.sparse.linalg import eigsh, splu
 from dat_runtime.core import graph
 from dat_runtime.core.params import Params
 
-__all__ = ["Theory", "analyse", "admissibility_violations", "lemma4", "bound"]
+__all__ = ["Theory", "admissibility_violations", "analyse", "bound", "lemma4"]
 
 
 @dataclass(frozen=True)
@@ -41,26 +41,34 @@ def analyse(params: Params) -> Theory:
     eps, alpha = params.eps, params.alpha
     beta = alpha + eps * lam2
     # eq5-15, eq5-18: eigenvalues of M are 1 − α − ε λ_i, 1 − k_x and 1 − k_r
-    rate = max(abs(1 - alpha), abs(1 - alpha - eps * lam_max), abs(1 - params.k_x),
-               abs(1 - params.k_r))
+    rate = max(
+        abs(1 - alpha), abs(1 - alpha - eps * lam_max), abs(1 - params.k_x), abs(1 - params.k_r)
+    )
     return Theory(
-        lambda2=lam2, lambda_max=lam_max, d_max=d_max, eps_max=1.0 / (2.0 * d_max),
-        alpha_max=1.0 - eps * d_max, beta=beta, ratio=alpha / beta, rate=rate,
+        lambda2=lam2,
+        lambda_max=lam_max,
+        d_max=d_max,
+        eps_max=1.0 / (2.0 * d_max),
+        alpha_max=1.0 - eps * d_max,
+        beta=beta,
+        ratio=alpha / beta,
+        rate=rate,
     )
 
 
-def admissibility_violations(params: Params, theory: Theory) -> list[str]:
+def admissibility_violations(params: Params) -> list[str]:
     """The hypotheses of lem4 / theor:conv that the gains break, one message each."""
+    d_max = float(graph.expected_degrees(params.edges, params.n_agents, params.drop_prob).max())
+    eps_max, alpha_max = 1.0 / (2.0 * d_max), 1.0 - params.eps * d_max
     out = []
-    if not 0 < params.eps < theory.eps_max:
+    if not 0 < params.eps < eps_max:
         out.append(
             f"algorithm.epsilon = {params.eps:g} is outside (0, 1/(2 d̄_max)) = "
-            f"(0, {theory.eps_max:.6g}) with d̄_max = {theory.d_max:.6g}"
+            f"(0, {eps_max:.6g}) with d̄_max = {d_max:.6g}"
         )
-    if not 0 < params.alpha < theory.alpha_max:
+    if not 0 < params.alpha < alpha_max:
         out.append(
-            f"algorithm.alpha = {params.alpha:g} is outside (0, 1 − ε d̄_max) = "
-            f"(0, {theory.alpha_max:.6g})"
+            f"algorithm.alpha = {params.alpha:g} is outside (0, 1 − ε d̄_max) = (0, {alpha_max:.6g})"
         )
     for name, k in (("k_x", params.k_x), ("k_r", params.k_r)):
         if not 0 < k < 1:

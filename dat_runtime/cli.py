@@ -1,0 +1,258 @@
+"""Command line: parse -> config -> one call -> exit code.
+
+Every command takes an optional CONFIG (TOML; the embedded paper example when omitted) and
+``--set dotted.key=value`` overrides.  Bad input prints ``error: <field>: <reason>`` and exits 2.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from dat_runtime import __version__, config
+from dat_runtime.errors import DatError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Delay- and packet-drop-tolerant multi-stage distributed average tracking.",
+    pretty_exceptions_enable=False,
+)
+out_console = Console()
+err_console = Console(stderr=True)
+
+ConfigArg = Annotated[
+    Path | None,
+    typer.Argument(help="TOML config (default: the embedded paper example).", show_default=False),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", help="Override a config value: dotted.key=value (TOML syntax).", show_default=False
+    ),
+]
+AllowOpt = Annotated[
+    bool, typer.Option("--allow-inadmissible", help="Run gains outside the paper's ranges.")
+]
+
+
+def _version(value: bool) -> None:
+    if value:
+        out_console.print(f"dat-runtime {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = False,
+) -> None:
+    pass
+
+
+def _load(path: Path | None, sets: list[str] | None, extra: dict[str, Any]) -> config.Config:
+    overrides = list(sets or [])
+    overrides += [f"{k}={v}" for k, v in extra.items() if v is not None]
+    return config.load(path, overrides)
+
+
+def _fmt(value: float | None, digits: int = 6) -> str:
+    if value is None or value != value:  # None or NaN
+        return "n/a"
+    return f"{value:.{digits}g}"
+
+
+@app.command()
+def theory(
+    config_path: ConfigArg = None,
+    sets: SetOpt = None,
+    stages: Annotated[
+        str, typer.Option(help="Comma-separated stage counts n to tabulate.")
+    ] = "1,10,100",
+    allow_inadmissible: AllowOpt = False,
+) -> None:
+    """λ2(L̄), d̄_max, admissible gains, α/β, and per n the bound and lem4's last stage."""
+    from dat_runtime.core import theory as th_mod
+
+    cfg = _load(config_path, sets, {})
+    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    try:
+        ns = sorted({int(s) for s in stages.split(",") if s.strip()} | {params.stages})
+    except ValueError:
+        raise DatError(f"--stages {stages!r}: expected comma-separated integers") from None
+    if not ns or min(ns) < 1:
+        raise DatError("--stages: stage counts must be >= 1")
+    th = th_mod.analyse(params)
+    t = Table(title="Expected graph and gains", show_header=False)
+    t.add_row("agents N, links |E|", f"{params.n_agents}, {len(params.edges)}")
+    t.add_row("λ2(L̄)", _fmt(th.lambda2))
+    t.add_row("λN(L̄)", _fmt(th.lambda_max))
+    t.add_row("d̄_max", _fmt(th.d_max))
+    t.add_row("ε admissible", f"(0, {_fmt(th.eps_max)})   ε = {_fmt(params.eps)}")
+    t.add_row("α admissible", f"(0, {_fmt(th.alpha_max)})   α = {_fmt(params.alpha)}")
+    t.add_row("k_x, k_r admissible", f"(0, 1)   k_x = {_fmt(params.k_x)}, k_r = {_fmt(params.k_r)}")
+    t.add_row("β = α + ε λ2", _fmt(th.beta))
+    t.add_row("α/β", _fmt(th.ratio))
+    t.add_row("rate ρ(M) (eq5-15)", _fmt(th.rate))
+    r_star = params.r_star
+    t.add_row(
+        "r̄*, ‖r̃*‖",
+        f"{_fmt(r_star.mean())}, {_fmt(float(((r_star - r_star.mean()) ** 2).sum() ** 0.5))}",
+    )
+    out_console.print(t)
+    problems = th_mod.admissibility_violations(params)
+    for p in problems:
+        err_console.print(f"[yellow]warning:[/] {p}")
+    s = Table(title="Stationary tracking error per stage count n")
+    s.add_column("n", justify="right")
+    s.add_column("bound (α/β)^n ‖r̃*‖", justify="right")
+    s.add_column("lem4 ‖r̄*1 − x^{n,*}‖", justify="right")
+    s.add_column("lem4 x^{n,*}")
+    x_all = th_mod.lemma4(params, max(ns))
+    for n in ns:
+        x_n = x_all[n - 1]
+        err = float(((x_n - r_star.mean()) ** 2).sum() ** 0.5)
+        shown = ", ".join(_fmt(v, 5) for v in x_n[:8]) + (" …" if len(x_n) > 8 else "")
+        s.add_row(str(n), _fmt(th_mod.bound(th, r_star, n)), _fmt(err), shown)
+    out_console.print(s)
+
+
+@app.command()
+def simulate(
+    config_path: ConfigArg = None,
+    sets: SetOpt = None,
+    trials: Annotated[int | None, typer.Option(help="Monte Carlo trials M.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Steps T.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of every random draw.")] = None,
+    stages: Annotated[int | None, typer.Option(help="Number of stages n.")] = None,
+    mode: Annotated[
+        str | None, typer.Option(help="full | naive | no-kf | no-predictor.", show_default=False)
+    ] = None,
+    all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    allow_inadmissible: AllowOpt = False,
+) -> None:
+    """Run the vectorised simulator; print the summary and write a results directory."""
+    from dat_runtime import results
+    from dat_runtime.core import theory as th_mod
+    from dat_runtime.core.params import Mode
+    from dat_runtime.sim import simulate as run_sim
+
+    cfg = _load(
+        config_path,
+        sets,
+        {
+            "simulate.trials": trials,
+            "run.steps": steps,
+            "run.seed": seed,
+            "algorithm.stages": stages,
+            "simulate.mode": f'"{mode}"' if mode else None,
+        },
+    )
+    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    out = out or Path("results") / time.strftime("simulate-%Y%m%d-%H%M%S")
+    results.prepare_dir(out, overwrite)
+    m_trials, t_steps, run_seed = cfg.simulate.trials, cfg.run.steps, cfg.run.seed
+    sim_mode = Mode(cfg.simulate.mode)
+    th = th_mod.analyse(params)
+
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("simulating"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} steps"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("sim", total=t_steps)
+        res = run_sim(
+            params,
+            trials=m_trials,
+            steps=t_steps,
+            seed=run_seed,
+            mode=sim_mode,
+            all_stages=all_stages,
+            progress=lambda k: bar.update(task, completed=k),
+        )
+    elapsed = time.perf_counter() - t0
+    final = results.final_figures(params, th, res.x[-1], res.r[-1], t_steps - 1)
+    results.write(
+        out,
+        config=cfg.model_dump(mode="json"),
+        params=params,
+        th=th,
+        final=final,
+        source={
+            "source": "simulate",
+            "mode": sim_mode.value,
+            "trials": m_trials,
+            "steps": t_steps,
+            "seed": run_seed,
+        },
+        x=res.x,
+        r=res.r,
+        r_hat=res.r_hat,
+        stages=res.stages,
+    )
+    _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
+
+
+def _print_summary(
+    final: Any, params: Any, mode: str, trials: int, steps: int, elapsed: float, out: Path
+) -> None:
+    t = Table(
+        title=f"{mode}: N={params.n_agents}, n={params.stages}, τ={params.tau}, "
+        f"M={trials} trials, T={steps} steps ({elapsed:.2f} s)"
+    )
+    t.add_column("figure at the last step")
+    t.add_column("value", justify="right")
+    t.add_column("MC std. error", justify="right")
+    t.add_row(
+        escape("‖E[x^n − r̄ 1]‖ (eq3-5)"), _fmt(final.error_of_mean), _fmt(final.error_of_mean_se)
+    )
+    t.add_row("E‖x^n − r̄ 1‖", _fmt(final.mean_error_norm), _fmt(final.mean_error_norm_se))
+    t.add_row("lem4 prediction ‖r̄*1 − x^{n,*}‖", _fmt(final.lemma4_error), "")
+    t.add_row("theor:conv bound (α/β)^n ‖r̃*‖", _fmt(final.bound), "")
+    t.add_row("δ(k) = (α/β)^n ‖r̃(k)‖ (mean)", _fmt(final.delta), "")
+    t.add_row("max_i |mean x_i^n − x_i^{n,*}| / SE", _fmt(final.max_lemma4_z, 3), "")
+    out_console.print(t)
+    out_console.print(f"results written to {out}/ (summary.json, trace.parquet)")
+
+
+def main() -> None:
+    try:
+        app(standalone_mode=False)
+    except DatError as err:
+        err_console.print(f"error: {err}", markup=False, highlight=False)
+        sys.exit(2)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        err_console.print("aborted")
+        sys.exit(130)
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        sys.exit(130)
+    except Exception as err:  # click usage errors carry their own exit codes
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            sys.exit(err.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,426 @@
+"""Configuration: pydantic models loaded from TOML, ``--set`` overrides, and resolution to Params.
+
+This is the one place defaults live.  The embedded default is the paper's example
+(``dat_runtime/configs/paper_example.toml``).  Every error becomes a :class:`ConfigError` whose
+message names the field and the reason.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dat_runtime.core import graph as graphs
+from dat_runtime.core.params import Mode, Params
+from dat_runtime.core.reference import Exponential, Schedule, Window
+from dat_runtime.errors import ConfigError
+
+__all__ = [
+    "DEFAULT_CONFIG_NAME",
+    "Config",
+    "apply_overrides",
+    "load",
+    "load_default",
+    "resolve",
+]
+
+DEFAULT_CONFIG_NAME = "paper_example.toml"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---------------------------------------------------------------------------------------- graph
+class PathGraph(_Model):
+    kind: Literal["path"]
+    agents: int = Field(ge=2)
+
+
+class RingGraph(_Model):
+    kind: Literal["ring"]
+    agents: int = Field(ge=3)
+
+
+class StarGraph(_Model):
+    kind: Literal["star"]
+    agents: int = Field(ge=2)
+
+
+class CompleteGraph(_Model):
+    kind: Literal["complete"]
+    agents: int = Field(ge=2)
+
+
+class GridGraph(_Model):
+    kind: Literal["grid"]
+    rows: int = Field(ge=1)
+    cols: int = Field(ge=1)
+
+
+class ErdosRenyiGraph(_Model):
+    kind: Literal["erdos-renyi"]
+    agents: int = Field(ge=2)
+    prob: float = Field(gt=0, le=1)
+    seed: int = Field(0, ge=0)
+
+
+class GeometricGraph(_Model):
+    kind: Literal["geometric"]
+    agents: int = Field(ge=2)
+    radius: float = Field(gt=0)
+    seed: int = Field(0, ge=0)
+
+
+class EdgeListGraph(_Model):
+    kind: Literal["edges"]
+    agents: int = Field(ge=2)
+    edges: list[tuple[int, int]] = Field(min_length=1)
+
+
+GraphConfig = Annotated[
+    PathGraph
+    | RingGraph
+    | StarGraph
+    | CompleteGraph
+    | GridGraph
+    | ErdosRenyiGraph
+    | GeometricGraph
+    | EdgeListGraph,
+    Field(discriminator="kind"),
+]
+
+
+# ------------------------------------------------------------------------------ other sections
+Probability = Annotated[float, Field(ge=0, lt=1)]
+
+
+class NetworkConfig(_Model):
+    drop_prob: Probability | list[Probability] = 0.0
+    """p_ij (eq3-2): one value for every link, or one per edge in the graph's edge order."""
+    drop_model: Literal["per-link", "per-direction"] = "per-link"
+
+
+class AlgorithmConfig(_Model):
+    tau: int = Field(5, ge=0)
+    stages: int = Field(10, ge=1)
+    epsilon: float = 0.125
+    alpha: float = 0.5
+    k_x: float = 0.5
+    k_r: float = 0.5
+    allow_inadmissible: bool = False
+    """Run gains outside the ranges of lem4 / theor:conv (for experiments)."""
+
+
+class ZeroInput(_Model):
+    kind: Literal["zero"]
+
+
+class WindowInput(_Model):
+    kind: Literal["window"]
+    value: float
+    start: int = Field(ge=0)
+    stop: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WindowInput:
+        if self.stop < self.start:
+            raise ValueError("stop must be >= start")
+        return self
+
+
+class ExponentialInput(_Model):
+    kind: Literal["exponential"]
+    amplitude: float
+    rate: float = Field(ge=0, lt=1)
+    start: int = Field(0, ge=0)
+
+
+class Segment(_Model):
+    start: int = Field(ge=0)
+    stop: int = Field(ge=0)
+    value: float
+
+
+class PiecewiseInput(_Model):
+    kind: Literal["piecewise"]
+    segments: list[Segment] = Field(min_length=1)
+
+
+InputConfig = Annotated[
+    ZeroInput | WindowInput | ExponentialInput | PiecewiseInput, Field(discriminator="kind")
+]
+
+PerAgent = float | list[float]
+
+
+class ReferenceConfig(_Model):
+    """eq3-4.  Every value is one number for all agents or a list with one per agent."""
+
+    initial: PerAgent = 0.0
+    h: PerAgent = 1.0
+    phi: PerAgent = 0.01
+    psi: PerAgent = 1.0
+    input: InputConfig | list[InputConfig] = ZeroInput(kind="zero")
+
+
+class InitConfig(_Model):
+    """Initial values; x and x_hat may also be a list of per-agent lists (one value per stage)."""
+
+    x: PerAgent | list[list[float]] = 0.0
+    x_hat: PerAgent | list[list[float]] = 0.0
+    r_hat: PerAgent = 0.0
+    p: PerAgent = 1.0
+    r_pred: PerAgent = 0.0
+
+
+class RunConfig(_Model):
+    steps: int = Field(1000, ge=1)
+    seed: int = Field(0, ge=0)
+
+
+class SimulateConfig(_Model):
+    trials: int = Field(100, ge=1)
+    mode: Mode = Mode.FULL
+
+
+class Config(_Model):
+    graph: GraphConfig = PathGraph(kind="path", agents=4)
+    network: NetworkConfig = NetworkConfig()
+    algorithm: AlgorithmConfig = AlgorithmConfig()
+    reference: ReferenceConfig = ReferenceConfig()
+    init: InitConfig = InitConfig()
+    run: RunConfig = RunConfig()
+    simulate: SimulateConfig = SimulateConfig()
+
+
+# ------------------------------------------------------------------------------------- loading
+def _format_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    # keep field names and list indices; drop pydantic's union-branch labels ("constrained-float")
+    parts = [
+        f"[{p}]" if isinstance(p, int) else f".{p}"
+        for p in first["loc"]
+        if isinstance(p, int) or str(p).isidentifier()
+    ]
+    loc = "".join(parts).lstrip(".") or "config"
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    return f"{loc}: {msg}"
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(err)) from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from None
+
+
+def default_dict() -> dict[str, Any]:
+    """The embedded paper example, as a raw dict."""
+    text = resources.files("dat_runtime").joinpath("configs", DEFAULT_CONFIG_NAME).read_text()
+    return tomllib.loads(text)
+
+
+def load_default() -> Config:
+    return from_dict(default_dict())
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word: keep it as a string (e.g. drop_model=per-direction)
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``dotted.key=value`` overrides (values in TOML syntax) to a raw config dict."""
+    data = _deepcopy(data)
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {key}: {part} is not a table")
+            node = child
+        node[parts[-1]] = _parse_value(value.strip())
+    return data
+
+
+def _deepcopy(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {k: _deepcopy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deepcopy(v) for v in data]
+    return data
+
+
+def load(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load ``path`` (or the embedded paper example) and apply ``--set`` overrides."""
+    data = default_dict() if path is None else read_toml(path)
+    return from_dict(apply_overrides(data, overrides or []))
+
+
+# ----------------------------------------------------------------------------------- resolving
+def build_edges(g: GraphConfig) -> tuple[int, np.ndarray]:
+    """(N, edges) of a graph section; raises ConfigError if the graph is not connected."""
+    try:
+        match g:
+            case PathGraph():
+                n, e = g.agents, graphs.path(g.agents)
+            case RingGraph():
+                n, e = g.agents, graphs.ring(g.agents)
+            case StarGraph():
+                n, e = g.agents, graphs.star(g.agents)
+            case CompleteGraph():
+                n, e = g.agents, graphs.complete(g.agents)
+            case GridGraph():
+                n, e = g.rows * g.cols, graphs.grid(g.rows, g.cols)
+            case ErdosRenyiGraph():
+                n, e = g.agents, graphs.erdos_renyi(g.agents, g.prob, g.seed)
+            case GeometricGraph():
+                n, e = g.agents, graphs.geometric(g.agents, g.radius, g.seed)
+            case EdgeListGraph():
+                n, e = g.agents, graphs.normalise_edges(g.edges, g.agents)
+    except ValueError as err:
+        raise ConfigError(f"graph.edges: {err}") from None
+    if n < 2:
+        raise ConfigError("graph: at least 2 agents are needed")
+    if not graphs.is_connected(e, n):
+        raise ConfigError(
+            f"graph: the {g.kind} graph is disconnected (the paper assumes connected)"
+        )
+    return n, e
+
+
+def _per_agent(value: float | list[float], n: int, field: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        return np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ConfigError(
+            f"{field}: expected one number or a list of {n} (one per agent), got {len(value)}"
+        )
+    return arr
+
+
+def _per_agent_stage(value: Any, n: int, stages: int, field: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except ValueError:
+        raise ConfigError(
+            f"{field}: lists of per-agent stage values must all have {stages} entries"
+        ) from None
+    if arr.ndim == 0:
+        return np.full((n, stages), float(arr))
+    if arr.shape == (n,):
+        return np.repeat(arr[:, None], stages, axis=1)
+    if arr.shape == (n, stages):
+        return arr
+    raise ConfigError(
+        f"{field}: expected a number, {n} numbers (one per agent) or {n} lists of {stages} "
+        f"(one per agent and stage), got shape {arr.shape}"
+    )
+
+
+def _schedule(cfg: InputConfig) -> Schedule:
+    match cfg:
+        case ZeroInput():
+            return Schedule()
+        case WindowInput():
+            return Schedule((Window(cfg.value, cfg.start, cfg.stop),))
+        case ExponentialInput():
+            return Schedule((Exponential(cfg.amplitude, cfg.rate, cfg.start),))
+        case PiecewiseInput():
+            return Schedule(tuple(Window(s.value, s.start, s.stop) for s in cfg.segments))
+    raise AssertionError(cfg)
+
+
+def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
+    """Validate the whole configuration against itself and build the core's Params."""
+    n, edges = build_edges(cfg.graph)
+    net, alg, ref, ini = cfg.network, cfg.algorithm, cfg.reference, cfg.init
+    if isinstance(net.drop_prob, list):
+        if len(net.drop_prob) != len(edges):
+            raise ConfigError(
+                f"network.drop_prob: expected one number or a list of {len(edges)} "
+                f"(one per edge), got {len(net.drop_prob)}"
+            )
+        drop = np.asarray(net.drop_prob, dtype=np.float64)
+    else:
+        drop = np.full(len(edges), float(net.drop_prob))
+    h = _per_agent(ref.h, n, "reference.h")
+    phi = _per_agent(ref.phi, n, "reference.phi")
+    psi = _per_agent(ref.psi, n, "reference.psi")
+    if np.any(h <= 0):
+        raise ConfigError("reference.h: the measurement gain must be > 0")
+    if np.any(phi < 0):
+        raise ConfigError("reference.phi: a variance cannot be negative")
+    if np.any(psi <= 0):
+        raise ConfigError(
+            "reference.psi: the measurement noise variance must be > 0 (Assumption ass2(ii))"
+        )
+    inputs = ref.input if isinstance(ref.input, list) else [ref.input] * n
+    if len(inputs) != n:
+        raise ConfigError(
+            f"reference.input: expected one schedule or a list of {n}, got {len(inputs)}"
+        )
+    p0 = _per_agent(ini.p, n, "init.p")
+    if np.any(p0 < 0):
+        raise ConfigError("init.p: a mean-squared error cannot be negative")
+    params = Params(
+        n_agents=n,
+        edges=edges,
+        drop_prob=drop,
+        drop_model=net.drop_model,
+        tau=alg.tau,
+        stages=alg.stages,
+        eps=alg.epsilon,
+        alpha=alg.alpha,
+        k_x=alg.k_x,
+        k_r=alg.k_r,
+        h=h,
+        phi=phi,
+        psi=psi,
+        r0=_per_agent(ref.initial, n, "reference.initial"),
+        inputs=tuple(_schedule(s) for s in inputs),
+        x0=_per_agent_stage(ini.x, n, alg.stages, "init.x"),
+        x_hat0=_per_agent_stage(ini.x_hat, n, alg.stages, "init.x_hat"),
+        r_hat0=_per_agent(ini.r_hat, n, "init.r_hat"),
+        p0=p0,
+        r_pred0=_per_agent(ini.r_pred, n, "init.r_pred"),
+    )
+    if not (allow_inadmissible or alg.allow_inadmissible):
+        from dat_runtime.core import theory
+
+        problems = theory.admissibility_violations(params)
+        if problems:
+            raise ConfigError(
+                problems[0] + " (set algorithm.allow_inadmissible = true or pass "
+                "--allow-inadmissible to run it anyway)"
+            )
+    return params
