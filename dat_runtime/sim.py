@@ -13,6 +13,7 @@ run equals the per-agent network with the same seed.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,37 +53,38 @@ class _DeliveredLinks:
         cols = np.concatenate([edges[:, 1], edges[:, 0]])  # sender j
         eid = np.concatenate([e_idx, e_idx])
         order = np.lexsort((cols, rows))
-        rows, cols, self._edge = rows[order], cols[order], eid[order]
+        rows, cols, edge = rows[order], cols[order], eid[order]
         nnz = len(rows)
-        base_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+        idx = np.int32 if trials * nnz < 2**31 - 1 else np.int64
+        base_start = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))[:-1]])
         t = np.arange(trials)
-        self._indices = (cols[None, :] + (t * n)[:, None]).ravel()
-        self._indptr = np.concatenate(
-            [(base_indptr[:-1][None, :] + (t * nnz)[:, None]).ravel(), [trials * nnz]]
-        )
+        self._indices = (cols[None, :] + (t * n)[:, None]).ravel().astype(idx)
+        # every agent of a connected graph has a neighbour, so no row of W is structurally empty
+        self._row_start = (base_start[None, :] + (t * nnz)[:, None]).ravel()
         self._shape = (trials * n, trials * n)
-        self._model = params.drop_model
+        self._idx = idx
         tt = t[:, None]
-        if self._model == "per-link":
+        if params.drop_model == "per-link":
+            # both directions of a link share one draw: entry (t, i <- j) reads θ of edge {i, j}
             self._keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
-            self._p = params.drop_prob
+            self._thresh = drops.threshold(params.drop_prob)
+            self._take = ((t * len(edges))[:, None] + edge[None, :]).ravel()
         else:
             self._keys = drops.link_keys(seed, tt, rows[None, :], cols[None, :], "per-direction")
-            self._p = params.drop_prob[self._edge]
-        self._cs = np.zeros(trials * nnz + 1, dtype=np.int64)
+            self._thresh = drops.threshold(params.drop_prob[edge])
+            self._take = None
         self._ones = np.ones(trials * nnz)
 
     def at(self, m: int) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
         """(W(m), d̃(m)): delivered adjacency and delivered degrees (a_ij = 1)."""
-        theta = drops.delivered(self._keys, self._p, m)
-        if self._model == "per-link":
-            theta = theta[:, self._edge]  # both directions of a link share one draw
-        mask = theta.ravel()
-        np.cumsum(mask, out=self._cs[1:])
-        indptr = self._cs[self._indptr]
-        indices = self._indices[mask]
+        theta = drops.delivered_at(self._keys, self._thresh, m)
+        mask = theta.ravel() if self._take is None else np.take(theta, self._take)
+        indices = np.compress(mask, self._indices)
+        counts = np.add.reduceat(mask.view(np.uint8), self._row_start, dtype=self._idx)
+        indptr = np.zeros(counts.size + 1, dtype=self._idx)
+        np.cumsum(counts, out=indptr[1:])
         w = sp.csr_matrix((self._ones[: indices.size], indices, indptr), shape=self._shape)
-        return w, np.diff(indptr).astype(np.float64)
+        return w, counts.astype(np.float64)
 
 
 def simulate(
@@ -125,7 +127,17 @@ def simulate(
     report_every = max(1, steps // 100)
     v_tab = np.zeros((0, n_agents))
     k_tab = 0
+    def draws(m: int) -> tuple[tuple[sp.csr_matrix, NDArray], tuple[NDArray, NDArray]]:
+        return links.at(m), ref.noise(m)
+
+    # The draws are pure functions of the step (DESIGN §3), so a second thread prepares step m+1's
+    # delivered links and noise while this one computes step m (numpy releases the GIL).
+    pool = ThreadPoolExecutor(max_workers=1)
+    upcoming = pool.submit(draws, 0)
     for m in range(steps):
+        (w, deg), noise = upcoming.result()
+        if m + 1 < steps:
+            upcoming = pool.submit(draws, m + 1)
         if m + tau >= k_tab + len(v_tab):  # tabulate v(k) for k in [m − 1, m + CHUNK + τ)
             k_tab = max(m - 1, 0)
             v_tab = input_table(list(params.inputs), k_tab, m + _CHUNK + tau + 1)
@@ -133,7 +145,7 @@ def simulate(
         def v(k: int, tab: NDArray[np.float64] = v_tab, k0: int = k_tab) -> NDArray[np.float64]:
             return np.tile(tab[k - k0], trials)
 
-        z = ref.measure(m)
+        z = ref.measure(m, noise)
         if not use_kf:
             r_est = z / h
         elif m >= 1:
@@ -156,7 +168,6 @@ def simulate(
             rec_rh[m] = r_est
             if rec_st is not None:
                 rec_st[m] = x
-        w, deg = links.at(m)
         cons = w @ x_out  # Σ_j θ_ij x̂_j
         np.multiply(x_out, deg[:, None], out=u_new)
         np.subtract(u_new, cons, out=cons)  # Σ_j θ_ij (x̂_i − x̂_j)
@@ -166,9 +177,10 @@ def simulate(
         else:
             x += line.applied  # eq4-5
             line.push(u_new)
-        ref.advance(m, v(m))
+        ref.advance(m, v(m), noise)
         if progress is not None and (m + 1) % report_every == 0:
             progress(m + 1)
+    pool.shutdown()
 
     def shaped(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
         return None if a is None else a.reshape(steps, trials, n_agents, *a.shape[2:])

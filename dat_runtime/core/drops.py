@@ -38,6 +38,16 @@ def link_keys(
     raise ValueError(f"unknown drop model {model!r}")
 
 
+def threshold(drop_prob: ArrayLike) -> NDArray[np.int64]:
+    """⌈p · 2^53⌉: ``uniform ≥ p`` is exactly ``bits53 ≥ threshold`` (p · 2^53 is exact)."""
+    return np.ceil(np.asarray(drop_prob, dtype=np.float64) * 2.0**53).astype(np.int64)
+
+
 def delivered(keys: NDArray[np.uint64], drop_prob: ArrayLike, step: int) -> NDArray[np.bool_]:
-    """θ(step) for each key: True with probability 1 − p (eq3-2)."""
-    return rng.uniform(keys, step) >= np.asarray(drop_prob, dtype=np.float64)
+    """θ(step) for each key: True with probability 1 − p (eq3-2), i.e. uniform(key, step) ≥ p."""
+    return delivered_at(keys, threshold(drop_prob), step)
+
+
+def delivered_at(keys: NDArray[np.uint64], thresh: NDArray[np.int64], step: int) -> NDArray:
+    """:func:`delivered` with the threshold precomputed by :func:`threshold`."""
+    return rng.bits53(keys, step) >= thresh

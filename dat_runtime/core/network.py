@@ -56,8 +56,11 @@ def run_network(
         stages=np.empty((steps, n_agents, params.stages)) if all_stages else None,
     )
     for m in range(steps):
-        pairs = zip(agents, sensors, strict=True)
-        published = [a.predict(m, float(s.measure(m)[0])) for a, s in pairs]
+        noise = [s.noise(m) for s in sensors]
+        published = [
+            a.predict(m, float(s.measure(m, nz)[0]))
+            for a, s, nz in zip(agents, sensors, noise, strict=True)
+        ]
         for i, a in enumerate(agents):
             trace.x[m, i] = a.x[-1]
             trace.r[m, i] = sensors[i].r[0]
@@ -70,5 +73,5 @@ def run_network(
             }
             a.decide_and_apply(m, inbox)
         for i, s in enumerate(sensors):
-            s.advance(m, params.inputs[i].values(np.array([m])))
+            s.advance(m, params.inputs[i].values(np.array([m])), noise[i])
     return trace

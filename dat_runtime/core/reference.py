@@ -98,13 +98,22 @@ class ReferenceModel:
         self._h = h
         self._sd_w = np.sqrt(phi)
         self._sd_v = np.sqrt(psi)
-        self._key_w = rng.stream_key(seed, trial, rng.Channel.PROCESS_NOISE, agent)
-        self._key_v = rng.stream_key(seed, trial, rng.Channel.MEASUREMENT_NOISE, agent)
+        self._key = rng.stream_key(seed, trial, rng.Channel.NOISE, agent)
 
-    def measure(self, k: int) -> NDArray[np.float64]:
-        """z(k) = h r(k) + ϑ(k), ϑ(k) ~ N(0, ψ)  (eq3-4)."""
-        return self._h * self.r + self._sd_v * rng.normal(self._key_v, k)
+    def noise(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(ϑ(k), w(k)) with ϑ(k) ~ N(0, ψ) and w(k) ~ N(0, φ), independent: a pure function of k."""
+        n_v, n_w = rng.normal_pair(self._key, k)
+        n_v *= self._sd_v
+        n_w *= self._sd_w
+        return n_v, n_w
 
-    def advance(self, k: int, v_k: NDArray[np.float64]) -> None:
-        """r(k+1) = r(k) + v(k) + w(k), w(k) ~ N(0, φ)  (eq3-4)."""
-        self.r += v_k + self._sd_w * rng.normal(self._key_w, k)
+    def measure(self, k: int, noise: tuple[NDArray, NDArray] | None = None) -> NDArray[np.float64]:
+        """z(k) = h r(k) + ϑ(k)  (eq3-4)."""
+        n_v, _ = self.noise(k) if noise is None else noise
+        return self._h * self.r + n_v
+
+    def advance(self, k: int, v_k: NDArray[np.float64], noise: tuple | None = None) -> None:
+        """r(k+1) = r(k) + v(k) + w(k)  (eq3-4)."""
+        _, n_w = self.noise(k) if noise is None else noise
+        self.r += v_k
+        self.r += n_w

@@ -21,7 +21,8 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "Channel",
     "bits",
-    "normal",
+    "bits53",
+    "normal_pair",
     "stream_key",
     "uniform",
 ]
@@ -41,18 +42,22 @@ class Channel(enum.IntEnum):
 
     DROP_LINK = 1  # θ_ij(m), one draw per undirected link (per-link drop model)
     DROP_DIRECTION = 2  # θ_ij(m), one draw per receiver i and sender j (per-direction model)
-    PROCESS_NOISE = 3  # w_i(k) of eq3-4
-    MEASUREMENT_NOISE = 4  # ϑ_i(k) of eq3-4
+    NOISE = 3  # the pair (ϑ_i(k), w_i(k)) of eq3-4
     BURST_STATE = 5  # Gilbert–Elliott channel state transitions (beyond the paper)
 
 
 def _mix(z: NDArray[np.uint64]) -> NDArray[np.uint64]:
-    """SplitMix64 finaliser, in place on a fresh array."""
-    z ^= z >> _S30
+    """SplitMix64 finaliser, in place on a fresh array (numpy scalars become 0-d arrays)."""
+    z = np.asarray(z, dtype=np.uint64)
+    t = np.empty_like(z)
+    np.right_shift(z, _S30, out=t)
+    z ^= t
     z *= _M1
-    z ^= z >> _S27
+    np.right_shift(z, _S27, out=t)
+    z ^= t
     z *= _M2
-    z ^= z >> _S31
+    np.right_shift(z, _S31, out=t)
+    z ^= t
     return z
 
 
@@ -70,18 +75,35 @@ def stream_key(seed: int, trial: ArrayLike, channel: int, *ids: ArrayLike) -> ND
 def bits(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.uint64]:
     """64 random bits for each key at ``step`` (broadcast)."""
     with np.errstate(over="ignore"):
-        z = np.asarray(key, dtype=np.uint64) + np.asarray(step, dtype=np.uint64) * _GAMMA
-        return _mix(np.array(z, dtype=np.uint64, copy=True))
+        z = np.add(key, np.asarray(step, dtype=np.uint64) * _GAMMA, dtype=np.uint64)
+        return _mix(z)
+
+
+def bits53(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.int64]:
+    """The top 53 of the 64 bits, as int64 in [0, 2^53)."""
+    b = bits(key, step)
+    b >>= _S11
+    return b.view(np.int64)
 
 
 def uniform(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.float64]:
-    """Uniform draws in [0, 1) with 53 random bits."""
-    return (bits(key, step) >> _S11).astype(np.float64) * _TWO_M53
+    """Uniform draws in [0, 1) with 53 random bits: bits53 · 2^−53."""
+    return bits53(key, step).astype(np.float64) * _TWO_M53
 
 
-def normal(key: NDArray[np.uint64], step: ArrayLike) -> NDArray[np.float64]:
-    """Standard normal draws (Box–Muller on two counter draws: counters 2·step and 2·step + 1)."""
+def normal_pair(
+    key: NDArray[np.uint64], step: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Two independent standard normals per key (Box–Muller on counters 2·step and 2·step + 1).
+
+    With u1 = (bits53(2·step) + ½)·2^−53 ∈ (0, 1) and u2 = bits53(2·step + 1)·2^−53:
+    ρ = √(−2 ln u1), returns (ρ cos 2πu2, ρ sin 2πu2).
+    """
     step2 = np.asarray(step, dtype=np.uint64) * np.uint64(2)
-    u1 = ((bits(key, step2) >> _S11).astype(np.float64) + 0.5) * _TWO_M53  # in (0, 1)
-    u2 = (bits(key, step2 + np.uint64(1)) >> _S11).astype(np.float64) * _TWO_M53
-    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+    u1 = bits53(key, step2).astype(np.float64)
+    u1 += 0.5
+    u1 *= _TWO_M53
+    angle = bits53(key, step2 + np.uint64(1)).astype(np.float64)
+    angle *= 2.0 * np.pi * _TWO_M53
+    rho = np.sqrt(-2.0 * np.log(u1))
+    return rho * np.cos(angle), rho * np.sin(angle)
