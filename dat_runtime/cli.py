@@ -232,26 +232,15 @@ def _print_summary(
 
 
 def main() -> None:
+    """Entry point: usage errors are typer's (exit 2); our own errors print one line, exit 2."""
     try:
-        app(standalone_mode=False)
+        app()
     except DatError as err:
-        err_console.print(f"error: {err}", markup=False, highlight=False)
+        sys.stderr.write(f"error: {err}\n")
         sys.exit(2)
-    except typer.Exit as e:
-        sys.exit(e.exit_code)
-    except typer.Abort:
-        err_console.print("aborted")
-        sys.exit(130)
     except KeyboardInterrupt:
-        err_console.print("interrupted")
+        sys.stderr.write("interrupted\n")
         sys.exit(130)
-    except Exception as err:  # click usage errors carry their own exit codes
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            sys.exit(err.exit_code)
-        raise
 
 
 if __name__ == "__main__":

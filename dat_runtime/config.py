@@ -200,14 +200,33 @@ class Config(_Model):
 
 
 # ------------------------------------------------------------------------------------- loading
+_UNION_TAGS = {
+    "path",
+    "ring",
+    "star",
+    "complete",
+    "grid",
+    "geometric",
+    "edges",
+    "zero",
+    "window",
+    "exponential",
+    "piecewise",
+}
+
+
 def _format_error(err: ValidationError) -> str:
     first = err.errors()[0]
     # keep field names and list indices; drop pydantic's union-branch labels ("constrained-float")
-    parts = [
-        f"[{p}]" if isinstance(p, int) else f".{p}"
-        for p in first["loc"]
-        if isinstance(p, int) or str(p).isidentifier()
-    ]
+    # and the tag of a tagged union ("graph.path.agents" -> "graph.agents")
+    parts: list[str] = []
+    prev: object = None
+    for p in first["loc"]:
+        if isinstance(p, int):
+            parts.append(f"[{p}]")
+        elif str(p).isidentifier() and not (prev in ("graph", "input") and p in _UNION_TAGS):
+            parts.append(f".{p}")
+        prev = p
     loc = "".join(parts).lstrip(".") or "config"
     msg = first["msg"]
     if first["type"] == "extra_forbidden":

@@ -101,7 +101,7 @@ class ReferenceModel:
         self._key = rng.stream_key(seed, trial, rng.Channel.NOISE, agent)
 
     def noise(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(ϑ(k), w(k)) with ϑ(k) ~ N(0, ψ) and w(k) ~ N(0, φ), independent: a pure function of k."""
+        """(ϑ(k), w(k)), ϑ(k) ~ N(0, ψ) and w(k) ~ N(0, φ) independent: a pure function of k."""
         n_v, n_w = rng.normal_pair(self._key, k)
         n_v *= self._sd_v
         n_w *= self._sd_w

@@ -1,0 +1,167 @@
+"""Every CLI command, run as a subprocess, and the results-directory contract."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from dat_runtime.core import theory
+from dat_runtime.core.network import run_network
+
+from .conftest import paper
+
+
+def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "dat_runtime", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def test_version_and_help() -> None:
+    out = cli("--version")
+    assert out.returncode == 0 and out.stdout.startswith("dat-runtime ")
+    out = cli("--help")
+    assert out.returncode == 0 and "simulate" in out.stdout and "theory" in out.stdout
+
+
+def test_theory_prints_the_paper_numbers() -> None:
+    out = cli("theory", "--stages", "1,10,100")
+    assert out.returncode == 0, out.stderr
+    assert "0.292893" in out.stdout  # λ2(L̄)
+    assert "0.931773" in out.stdout  # α/β
+    assert "0.00255924" in out.stdout  # bound for n = 100: 0.931773^100 · 3
+
+
+def test_simulate_writes_the_results_contract(tmp_path: Path) -> None:
+    out_dir = tmp_path / "res"
+    out = cli(
+        "simulate",
+        "--trials",
+        "3",
+        "--steps",
+        "60",
+        "--seed",
+        "9",
+        "--stages",
+        "4",
+        "--all-stages",
+        "--out",
+        str(out_dir),
+    )
+    assert out.returncode == 0, out.stderr
+    assert "lem4 prediction" in out.stdout
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["edges"] == [[0, 1], [1, 2], [2, 3]]
+    assert summary["drop_prob"] == [0.5, 0.5, 0.5]
+    assert summary["tau"] == 5 and summary["stages"] == 4
+    assert summary["gains"] == {"epsilon": 0.125, "alpha": 0.5, "k_x": 0.5, "k_r": 0.5}
+    assert summary["reference_limit"] == pytest.approx([2.0, 1.0, 5.0, 2.0])
+    assert summary["config"]["algorithm"]["stages"] == 4 and summary["config"]["run"]["seed"] == 9
+    assert summary["theory"]["lambda2"] == pytest.approx(1 - np.cos(np.pi / 4))
+    params = paper("algorithm.stages=4")
+    assert summary["theory"]["lemma4_last_stage"] == pytest.approx(
+        theory.lemma4(params)[-1].tolist()
+    )
+    assert set(summary["final"]) >= {"error_of_mean", "error_of_mean_se", "bound", "lemma4_error"}
+
+    table = pq.read_table(out_dir / "trace.parquet")
+    assert table.column_names == [
+        "trial",
+        "step",
+        "agent",
+        "x",
+        "r",
+        "r_hat",
+        "x_1",
+        "x_2",
+        "x_3",
+        "x_4",
+    ]
+    assert table.num_rows == 3 * 60 * 4
+    t = table.to_pandas() if False else {c: table.column(c).to_numpy() for c in table.column_names}
+    assert np.array_equal(t["trial"][:5], [0, 0, 0, 0, 0]) and np.array_equal(
+        t["agent"][:5], [0, 1, 2, 3, 0]
+    )
+    np.testing.assert_array_equal(t["x"], t["x_4"])
+    # trial 0 of the file is the per-agent run with the same seed
+    ref = run_network(params, 60, seed=9)
+    first = t["trial"] == 0
+    np.testing.assert_allclose(t["x"][first].reshape(60, 4), ref.x, atol=1e-9)
+    np.testing.assert_allclose(t["r"][first].reshape(60, 4), ref.r, atol=1e-12)
+
+
+def test_simulate_refuses_to_overwrite_results(tmp_path: Path) -> None:
+    assert cli("simulate", "--trials", "1", "--steps", "5", "--out", str(tmp_path)).returncode == 0
+    out = cli("simulate", "--trials", "1", "--steps", "5", "--out", str(tmp_path))
+    assert out.returncode == 2 and "already holds results" in out.stderr
+    assert (
+        cli(
+            "simulate", "--trials", "1", "--steps", "5", "--out", str(tmp_path), "--overwrite"
+        ).returncode
+        == 0
+    )
+
+
+def test_simulate_modes_and_default_out_dir(tmp_path: Path) -> None:
+    out = cli("simulate", "--trials", "2", "--steps", "30", "--mode", "naive", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = (tmp_path / "results").iterdir()
+    assert json.loads((run_dir / "summary.json").read_text())["mode"] == "naive"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["simulate", "--set", "network.drop_prob=1.5"],
+            "error: network.drop_prob: Input should be less than 1",
+        ),
+        (
+            ["simulate", "--set", "algorithm.epsilon=0.7"],
+            "error: algorithm.epsilon = 0.7 is outside",
+        ),
+        (["simulate", "--mode", "turbo"], "error: simulate.mode: Input should be"),
+        (["simulate", "/nonexistent.toml"], "error: /nonexistent.toml: no such file"),
+        (
+            ["theory", "--set", "graph.agents=1"],
+            "error: graph.agents: Input should be greater than or equal to 2",
+        ),
+        (["theory", "--stages", "a,b"], "error: --stages 'a,b': expected comma-separated integers"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_and_no_traceback(args: list[str], message: str) -> None:
+    out = cli(*args)
+    assert out.returncode == 2
+    assert out.stderr.strip().startswith(message), out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_inadmissible_gains_run_with_the_flag(tmp_path: Path) -> None:
+    out = cli(
+        "simulate",
+        "--set",
+        "algorithm.epsilon=0.7",
+        "--allow-inadmissible",
+        "--trials",
+        "1",
+        "--steps",
+        "10",
+        "--out",
+        str(tmp_path / "r"),
+    )
+    assert out.returncode == 0, out.stderr
+
+
+def test_unknown_option_is_a_usage_error() -> None:
+    out = cli("simulate", "--trails", "3")
+    assert out.returncode == 2 and "No such option" in out.stderr

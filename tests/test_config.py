@@ -1,0 +1,155 @@
+"""Configuration: the embedded default, every graph kind, and the promised one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dat_runtime import config
+from dat_runtime.errors import ConfigError
+
+from .conftest import paper
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_configs_dir_holds_the_embedded_default() -> None:
+    shipped = (ROOT / "configs" / "paper_example.toml").read_text()
+    embedded = (ROOT / "dat_runtime" / "configs" / "paper_example.toml").read_text()
+    assert shipped == embedded
+    assert config.load(ROOT / "configs" / "paper_example.toml") == config.load_default()
+
+
+def test_default_is_the_paper_example() -> None:
+    cfg = config.load()
+    p = config.resolve(cfg)
+    assert p.n_agents == 4 and p.edges.tolist() == [[0, 1], [1, 2], [2, 3]]
+    assert p.drop_prob.tolist() == [0.5] * 3 and p.drop_model == "per-link"
+    assert (p.tau, p.eps, p.alpha, p.k_x, p.k_r) == (5, 0.125, 0.5, 0.5, 0.5)
+    assert p.phi.tolist() == [0.01] * 4 and p.psi.tolist() == [1.0] * 4 and p.h.tolist() == [1] * 4
+
+
+@pytest.mark.parametrize(
+    ("graph", "n", "n_edges"),
+    [
+        ("{kind='path', agents=7}", 7, 6),
+        ("{kind='ring', agents=7}", 7, 7),
+        ("{kind='star', agents=7}", 7, 6),
+        ("{kind='complete', agents=7}", 7, 21),
+        ("{kind='grid', rows=3, cols=4}", 12, 17),
+        ("{kind='edges', agents=3, edges=[[0, 1], [2, 1]]}", 3, 2),
+    ],
+)
+def test_graph_kinds(graph: str, n: int, n_edges: int) -> None:
+    p = paper(
+        f"graph={graph}",
+        "reference.input={kind='zero'}",
+        "reference.initial=0.0",
+        "algorithm.epsilon=0.05",
+    )
+    assert p.n_agents == n and len(p.edges) == n_edges
+    assert np.all(p.edges[:, 0] < p.edges[:, 1])
+
+
+@pytest.mark.parametrize("kind", ["erdos-renyi", "geometric"])
+def test_random_graphs_are_seeded(kind: str) -> None:
+    extra = "prob=0.5" if kind == "erdos-renyi" else "radius=0.5"
+    overrides = ["reference.input={kind='zero'}", "reference.initial=0.0", "algorithm.epsilon=0.02"]
+    a = paper(f"graph={{kind='{kind}', agents=20, {extra}, seed=3}}", *overrides)
+    b = paper(f"graph={{kind='{kind}', agents=20, {extra}, seed=3}}", *overrides)
+    c = paper(f"graph={{kind='{kind}', agents=20, {extra}, seed=4}}", *overrides)
+    assert np.array_equal(a.edges, b.edges) and not np.array_equal(a.edges, c.edges)
+
+
+def test_per_edge_drop_probabilities_and_input_schedules() -> None:
+    p = paper(
+        "network.drop_prob=[0.1, 0.2, 0.3]",
+        "reference.input=[{kind='zero'}, {kind='window', value=0.5, start=2, stop=6}, "
+        "{kind='exponential', amplitude=1.0, rate=0.5}, "
+        "{kind='piecewise', segments=[{start=0, stop=2, value=1.0}, "
+        "{start=5, stop=6, value=-3.0}]}]",
+    )
+    assert p.drop_prob.tolist() == [0.1, 0.2, 0.3]
+    np.testing.assert_allclose(p.r_star, [1.0, 2.0 + 2.0, 3.0 + 2.0, 4.0 + 2.0 - 3.0])
+    np.testing.assert_allclose(p.inputs[1].values(np.arange(8)), [0, 0, 0.5, 0.5, 0.5, 0.5, 0, 0])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ["graph={kind='edges', agents=4, edges=[[0, 1], [2, 3]]}"],
+            "graph: the edges graph is disconnected",
+        ),
+        (["network.drop_prob=1.0"], "network.drop_prob: Input should be less than 1"),
+        (
+            ["network.drop_prob=-0.1"],
+            "network.drop_prob: Input should be greater than or equal to 0",
+        ),
+        (["network.drop_prob=[0.1, 0.2]"], "network.drop_prob: expected one number or a list of 3"),
+        (["reference.phi=-0.01"], "reference.phi: a variance cannot be negative"),
+        (["reference.psi=0.0"], "reference.psi: the measurement noise variance must be > 0"),
+        (["reference.h=[1, 1, 0, 1]"], "reference.h: the measurement gain must be > 0"),
+        (["init.p=-1.0"], "init.p: a mean-squared error cannot be negative"),
+        (["init.x=[1, 2]"], "init.x: expected a number, 4 numbers"),
+        (["network.loss=0.1"], "network.loss: unknown key"),
+        (["colour=1"], "colour: unknown key"),
+        (
+            ["network.drop_model='sometimes'"],
+            "network.drop_model: Input should be 'per-link' or 'per-direction'",
+        ),
+        (["graph={kind='geometric', agents=5}"], "graph.radius: Field required"),
+        (["algorithm.tau=-1"], "algorithm.tau: Input should be greater than or equal to 0"),
+        (
+            ["reference.input={kind='exponential', amplitude=1.0, rate=1.0}"],
+            "rate: Input should be less than 1",
+        ),
+        (
+            ["algorithm.epsilon=0.6"],
+            "algorithm.epsilon = 0.6 is outside (0, 1/(2 d̄_max)) = (0, 0.5)",
+        ),
+        (["algorithm.alpha=0.9"], "algorithm.alpha = 0.9 is outside (0, 1 − ε d̄_max) = (0, 0.875)"),
+        (["algorithm.k_x=1.0"], "algorithm.k_x = 1 is outside (0, 1)"),
+        (["algorithm.k_r=0.0"], "algorithm.k_r = 0 is outside (0, 1)"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_field(overrides: list[str], message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        config.resolve(config.load(None, overrides))
+    text = str(err.value)
+    assert message in text and "\n" not in text
+
+
+def test_inadmissible_gains_run_when_explicitly_allowed() -> None:
+    cfg = config.load(None, ["algorithm.epsilon=0.6"])
+    assert config.resolve(cfg, allow_inadmissible=True).eps == 0.6
+    cfg = config.load(None, ["algorithm.epsilon=0.6", "algorithm.allow_inadmissible=true"])
+    assert config.resolve(cfg).eps == 0.6
+
+
+def test_file_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no such file"):
+        config.load(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[graph\nkind = 1")
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        config.load(bad)
+    with pytest.raises(ConfigError, match=r"expected dotted\.key=value"):
+        config.load(None, ["algorithm.tau"])
+    with pytest.raises(ConfigError, match="is not a table"):
+        config.load(None, ["run.steps.x=1"])
+
+
+def test_set_parses_toml_values_and_bare_words() -> None:
+    cfg = config.load(
+        None,
+        [
+            "network.drop_model=per-direction",
+            "algorithm.stages=3",
+            "reference.initial=[0.5, 1, 2, 3]",
+        ],
+    )
+    assert cfg.network.drop_model == "per-direction" and cfg.algorithm.stages == 3
+    assert cfg.reference.initial == [0.5, 1.0, 2.0, 3.0]

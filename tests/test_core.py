@@ -1,0 +1,119 @@
+"""The per-agent core: delay line, predictor exactness (eq5-3, eq5-7), scripted inboxes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dat_runtime.core.agent import AgentCore
+from dat_runtime.core.delay import DelayLine
+from dat_runtime.core.params import Mode
+
+from .conftest import paper
+
+
+@given(tau=st.integers(1, 9), pushes=st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=40))
+def test_delay_line_applies_each_decision_exactly_tau_steps_later(
+    tau: int, pushes: list[float]
+) -> None:
+    line = DelayLine(tau, ())
+    applied = []
+    for u in pushes:
+        applied.append(float(line.applied))
+        # the look-ahead sum is the sum of the pending decisions after the applied one
+        assert float(line.ahead_sum) == pytest.approx(float(line.pending()[1:].sum()), abs=1e-9)
+        line.push(np.float64(u))
+    assert applied == [0.0] * min(tau, len(pushes)) + pushes[: max(len(pushes) - tau, 0)]
+
+
+def _scripted_run(params, steps, inbox_for):
+    """Drive agent 0 alone; ``inbox_for(m)`` scripts what its neighbours sent."""
+    agent = AgentCore(params, 0)
+    published, true_x = [], []
+    for m in range(steps):
+        true_x.append(agent.x.copy())
+        published.append(agent.predict(m, z=1.0).copy())
+        agent.decide_and_apply(m, inbox_for(m))
+    return np.array(published), np.array(true_x)
+
+
+def test_prediction_error_follows_eq5_3_and_becomes_exact() -> None:
+    """x̂(m+τ|m) = x(m+τ) − e(m+1) with e(m+1) = (1 − k_x)^{m+1} (x(0) − x̂(0|−1))  (eq5-3, eq5-7)."""
+    params = paper("init.x=3.0", "init.x_hat=-1.0")
+    tau, k_x = params.tau, params.k_x
+    rng = np.random.default_rng(0)
+    script = {
+        m: {1: rng.normal(size=params.stages) if rng.random() < 0.5 else None} for m in range(120)
+    }
+    published, true_x = _scripted_run(params, 120, script.__getitem__)
+    e0 = 3.0 - (-1.0)
+    for m in range(120 - tau):
+        expected_err = (1 - k_x) ** (m + 1) * e0
+        np.testing.assert_allclose(true_x[m + tau] - published[m], expected_err, atol=1e-12)
+    # once the observer error has decayed the prediction is the true future state
+    np.testing.assert_allclose(published[80 : 120 - tau], true_x[80 + tau :], atol=1e-12)
+
+
+def test_decision_uses_only_delivered_neighbours() -> None:
+    """eq4-1 by hand for one step with τ = 0: a dropped neighbour (None) contributes nothing."""
+    params = paper(
+        "algorithm.tau=0",
+        "algorithm.stages=3",
+        "init.x=[[1,2,3],[0,0,0],[0,0,0],[0,0,0]]",
+        "init.r_hat=0.5",
+    )
+    agent = AgentCore(params, 1)  # agent 1 has neighbours 0 and 2
+    agent.x[:] = [1.0, 2.0, 4.0]
+    agent.predict(0, z=0.0)
+    x0 = np.array([0.0, 1.0, 1.0])
+    agent.decide_and_apply(0, {0: x0, 2: None})
+    eps, alpha = params.eps, params.alpha
+    own = np.array([1.0, 2.0, 4.0])
+    prev = np.array([0.5, 1.0, 2.0])  # x̂^0 = r̂(0), then the stages above
+    u = -eps * (own - x0) + alpha * (prev - own)
+    np.testing.assert_allclose(agent.x, own + u, atol=1e-15)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    n=st.integers(3, 9),
+    kind=st.sampled_from(["path", "ring", "star", "complete", "erdos-renyi"]),
+)
+def test_average_of_a_stage_is_kept_without_the_alpha_term(seed: int, n: int, kind: str) -> None:
+    """With α = 0, τ = 0 and per-link drops, Σ_i x_i^p is invariant on any connected graph."""
+    from dat_runtime.core import graph
+    from dat_runtime.core.network import run_network
+
+    if kind == "erdos-renyi" and not graph.is_connected(graph.erdos_renyi(n, 0.6, seed), n):
+        return
+    extra = f", prob=0.6, seed={seed}" if kind == "erdos-renyi" else ""
+    params = paper(
+        f"graph={{kind='{kind}', agents={n}{extra}}}",
+        "algorithm.tau=0",
+        "algorithm.alpha=0.0",
+        "algorithm.epsilon=0.05",
+        "network.drop_prob=0.3",
+        "network.drop_model='per-link'",
+        "reference.input={kind='zero'}",
+        "reference.initial=0.0",
+        f"init.x={np.linspace(-2, 3, n).tolist()}",
+        allow_inadmissible=True,  # α = 0 is outside (0, 1 − ε d̄_max) on purpose
+    )
+    trace = run_network(params, 30, seed=seed, all_stages=True)
+    sums = trace.stages.sum(axis=1)  # (T, n)
+    np.testing.assert_allclose(sums, np.broadcast_to(sums[0], sums.shape), atol=1e-12)
+
+
+def test_modes_publish_what_they_decide_from() -> None:
+    params = paper()
+    for mode in Mode:
+        agent = AgentCore(params, 0, mode)
+        out = agent.predict(0, z=2.0)
+        if mode.uses_predictor:
+            np.testing.assert_allclose(out, agent.x_hat1 + agent.line.ahead_sum)
+        else:
+            np.testing.assert_allclose(out, agent.x)
+        assert agent.r_est == (0.0 if mode.uses_kalman else 2.0)

@@ -1,0 +1,67 @@
+"""Counter-based draws (DESIGN §3): pure functions of their coordinates, right statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy import stats
+
+from dat_runtime.core import drops, rng
+
+
+@given(
+    seed=st.integers(0, 2**63),
+    i=st.integers(0, 10**6),
+    j=st.integers(0, 10**6),
+    m=st.integers(0, 2**40),
+)
+def test_a_draw_is_a_pure_function_of_its_coordinates(seed, i, j, m) -> None:
+    k1 = drops.link_keys(seed, 0, i, j, "per-link")
+    k2 = drops.link_keys(seed, 0, np.array([i, 5]), np.array([j, 6]), "per-link")[0]
+    assert rng.bits(k1, m) == rng.bits(k2, np.array([m]))[0]  # scalar and batched agree
+    # per-link: both ends see one draw; per-direction: the two directions are different streams
+    assert drops.link_keys(seed, 0, j, i, "per-link") == k1
+    if i != j:
+        assert drops.link_keys(seed, 0, i, j, "per-direction") != drops.link_keys(
+            seed, 0, j, i, "per-direction"
+        )
+
+
+@pytest.mark.parametrize("p", [0.0, 0.05, 0.5, 0.9])
+@pytest.mark.parametrize("model", ["per-link", "per-direction"])
+def test_drop_rate_is_inside_a_binomial_band(p: float, model: str) -> None:
+    keys = drops.link_keys(11, 0, np.arange(200)[:, None], np.arange(200, 400)[None, :], model)
+    delivered = np.stack([drops.delivered(keys, p, m) for m in range(25)])
+    n = delivered.size
+    dropped = n - delivered.sum()
+    sd = np.sqrt(n * p * (1 - p))
+    assert abs(dropped - n * p) <= 5 * sd
+    if p == 0.0:
+        assert delivered.all()
+
+
+def test_drops_are_independent_across_steps_and_links() -> None:
+    keys = drops.link_keys(3, 0, np.arange(400), np.arange(400) + 1000, "per-link")
+    th = np.stack([drops.delivered(keys, 0.5, m) for m in range(400)]).astype(float)
+    # lag-1 correlation in time and across neighbouring links is ~ N(0, 1/n)
+    lag_t = np.corrcoef(th[:-1].ravel(), th[1:].ravel())[0, 1]
+    lag_l = np.corrcoef(th[:, :-1].ravel(), th[:, 1:].ravel())[0, 1]
+    assert abs(lag_t) < 5 / np.sqrt(th.size) and abs(lag_l) < 5 / np.sqrt(th.size)
+
+
+def test_threshold_comparison_equals_the_uniform_comparison() -> None:
+    keys = rng.stream_key(5, 0, 1, np.arange(50_000))
+    for p in (0.0, 1e-9, 0.123456789, 0.5, 0.999):
+        assert np.array_equal(drops.delivered(keys, p, 7), rng.uniform(keys, 7) >= p)
+
+
+def test_normal_pairs_are_standard_and_independent() -> None:
+    keys = rng.stream_key(9, 0, rng.Channel.NOISE, np.arange(100_000))
+    a, b = rng.normal_pair(keys, 3)
+    for x in (a, b):
+        assert stats.kstest(x, "norm").pvalue > 1e-4
+    assert abs(np.corrcoef(a, b)[0, 1]) < 5 / np.sqrt(a.size)
+    c, _ = rng.normal_pair(keys, 4)
+    assert abs(np.corrcoef(a, c)[0, 1]) < 5 / np.sqrt(a.size)
