@@ -159,10 +159,28 @@ InputConfig = Annotated[
 PerAgent = float | list[float]
 
 
+class UniformSpread(_Model):
+    """Per-agent values drawn once, uniformly in [low, high), from an explicit seed."""
+
+    kind: Literal["uniform"]
+    low: float
+    high: float
+    seed: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> UniformSpread:
+        if self.high < self.low:
+            raise ValueError("high must be >= low")
+        return self
+
+    def draw(self, n: int) -> np.ndarray:
+        return np.random.default_rng(self.seed).uniform(self.low, self.high, n)
+
+
 class ReferenceConfig(_Model):
     """eq3-4.  Every value is one number for all agents or a list with one per agent."""
 
-    initial: PerAgent = 0.0
+    initial: PerAgent | UniformSpread = 0.0
     h: PerAgent = 1.0
     phi: PerAgent = 0.01
     psi: PerAgent = 1.0
@@ -216,7 +234,10 @@ _UNION_TAGS = {
 
 
 def _format_error(err: ValidationError) -> str:
-    first = err.errors()[0]
+    # a union reports one error per branch: prefer the branch whose type matched and failed later
+    wrong_type = ("_type", "_parsing", "union_tag_invalid", "literal_error")
+    errors = err.errors()
+    first = min(errors, key=lambda e: (e["type"].endswith(wrong_type), -len(e["loc"])))
     # keep field names and list indices; drop pydantic's union-branch labels ("constrained-float")
     # and the tag of a tagged union ("graph.path.agents" -> "graph.agents")
     parts: list[str] = []
@@ -425,7 +446,9 @@ def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
         h=h,
         phi=phi,
         psi=psi,
-        r0=_per_agent(ref.initial, n, "reference.initial"),
+        r0=ref.initial.draw(n)
+        if isinstance(ref.initial, UniformSpread)
+        else _per_agent(ref.initial, n, "reference.initial"),
         inputs=tuple(_schedule(s) for s in inputs),
         x0=_per_agent_stage(ini.x, n, alg.stages, "init.x"),
         x_hat0=_per_agent_stage(ini.x_hat, n, alg.stages, "init.x_hat"),

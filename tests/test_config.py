@@ -153,3 +153,16 @@ def test_set_parses_toml_values_and_bare_words() -> None:
     )
     assert cfg.network.drop_model == "per-direction" and cfg.algorithm.stages == 3
     assert cfg.reference.initial == [0.5, 1.0, 2.0, 3.0]
+
+
+def test_uniform_initial_references_are_seeded() -> None:
+    spread = "reference.initial={kind='uniform', low=-1.0, high=3.0, seed=5}"
+    a, b = paper(spread).r0, paper(spread).r0
+    assert np.array_equal(a, b) and np.all((a >= -1) & (a < 3)) and len(np.unique(a)) == 4
+    with pytest.raises(ConfigError, match="high must be >= low"):
+        paper("reference.initial={kind='uniform', low=1.0, high=0.0}")
+
+
+def test_shipped_configs_load() -> None:
+    for path in (ROOT / "configs").glob("*.toml"):
+        assert config.resolve(config.load(path)).n_agents >= 2
