@@ -4,7 +4,8 @@
     python bench/bench_sim.py --quick    # a smaller run to check the script works
 
 (a) the paper example with n = 100, M = 1000 trials, T = 1000 steps;
-(b) a random geometric graph of N = 10,000 agents (configs/geometric_10k.toml), n = 10, T = 1000, M = 1;
+(b) a random geometric graph of N = 10,000 agents (configs/geometric_10k.toml), n = 10, T = 1000,
+    M = 1;
 (c) the same case run by the per-agent core (filterpy, one AgentCore per agent) and by the simulator
     in the same process, and their ratio.
 """
