@@ -1,9 +1,10 @@
 """The vectorised simulator: the core's equations over all agents and Monte Carlo trials at once.
 
 State arrays have one row per (trial, agent) — row ``t·N + i`` — and one column per stage.  The
-consensus term Σ_j θ_ij(m) a_ij (x̂_i − x̂_j) is a sparse product: each step keeps only the delivered
-directed links of every trial (θ = 1) in one block-diagonal CSR matrix W(m), so the work is
-proportional to the links that actually carry a packet, and no dense N×N matrix is ever formed.
+consensus term Σ_j θ_ij(m) a_ij (x̂_i − x̂_j) is one sparse product with the delivered Laplacian L̃(m):
+each step keeps only the delivered directed links of every trial (θ = 1) in one block-diagonal CSR
+matrix, so the work is proportional to the links that carry a packet, and no dense N×N matrix is
+ever formed.
 
 The per-step order and every equation are those of :class:`dat_runtime.core.agent.AgentCore`
 (DESIGN §2); the drop and noise draws are the same counter-based values (DESIGN §3), so trial 0 of a
@@ -43,24 +44,33 @@ class SimResult:
     final_x: NDArray[np.float64]  # (M, N, n) x(T)
 
 
-class _DeliveredLinks:
-    """W(m): the block-diagonal adjacency of the delivered directed links of every trial."""
+class _DeliveredLaplacian:
+    """L̃(m): the block-diagonal Laplacian of the delivered directed links of every trial.
+
+    Row t·N + i holds d̃_i(m) = Σ_j θ_ij(m) a_ij on the diagonal and −θ_ij(m) a_ij off it, so
+    L̃(m) x̂ = Σ_j θ_ij a_ij (x̂_i − x̂_j) in one sparse product.  Only delivered links are stored.
+    """
 
     def __init__(self, params: Params, trials: int, seed: int) -> None:
         n, edges = params.n_agents, params.edges
-        e_idx = np.arange(len(edges))
-        rows = np.concatenate([edges[:, 0], edges[:, 1]])  # receiver i
-        cols = np.concatenate([edges[:, 1], edges[:, 0]])  # sender j
-        eid = np.concatenate([e_idx, e_idx])
-        order = np.lexsort((cols, rows))
-        rows, cols, edge = rows[order], cols[order], eid[order]
-        nnz = len(rows)
-        idx = np.int32 if trials * nnz < 2**31 - 1 else np.int64
-        base_start = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))[:-1]])
+        n_edges = len(edges)
+        e_idx = np.arange(n_edges)
+        diag = np.arange(n)
+        # each row: its diagonal slot first, then the senders j of its directed links (i <- j)
+        rows = np.concatenate([diag, edges[:, 0], edges[:, 1]])
+        cols = np.concatenate([diag, edges[:, 1], edges[:, 0]])
+        is_off = np.concatenate([np.zeros(n, bool), np.ones(2 * n_edges, bool)])
+        edge = np.concatenate([np.zeros(n, np.int64), e_idx, e_idx])
+        direction = np.concatenate([np.zeros(n, np.int64), e_idx, e_idx + n_edges])
+        order = np.lexsort((cols, is_off, rows))
+        rows, cols, is_off = rows[order], cols[order], is_off[order]
+        edge, direction = edge[order], direction[order]
+        width = len(rows)  # entries per trial
+        idx = np.int32 if trials * width < 2**31 - 1 else np.int64
+        row_start = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))[:-1]])
         t = np.arange(trials)
         self._indices = (cols[None, :] + (t * n)[:, None]).ravel().astype(idx)
-        # every agent of a connected graph has a neighbour, so no row of W is structurally empty
-        self._row_start = (base_start[None, :] + (t * nnz)[:, None]).ravel()
+        self._row_start = (row_start[None, :] + (t * width)[:, None]).ravel()
         self._shape = (trials * n, trials * n)
         self._idx = idx
         tt = t[:, None]
@@ -68,23 +78,32 @@ class _DeliveredLinks:
             # both directions of a link share one draw: entry (t, i <- j) reads θ of edge {i, j}
             self._keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
             self._thresh = drops.threshold(params.drop_prob)
-            self._take = ((t * len(edges))[:, None] + edge[None, :]).ravel()
+            source, per_trial = edge, n_edges
         else:
-            self._keys = drops.link_keys(seed, tt, rows[None, :], cols[None, :], "per-direction")
-            self._thresh = drops.threshold(params.drop_prob[edge])
-            self._take = None
-        self._ones = np.ones(trials * nnz)
+            senders = np.concatenate([edges[:, 1], edges[:, 0]])
+            receivers = np.concatenate([edges[:, 0], edges[:, 1]])
+            self._keys = drops.link_keys(
+                seed, tt, receivers[None, :], senders[None, :], "per-direction"
+            )
+            self._thresh = drops.threshold(np.concatenate([params.drop_prob] * 2))
+            source, per_trial = direction, 2 * n_edges
+        # where each stored entry reads its θ; diagonal slots read a constant True at the end
+        take = source[None, :] + (t * per_trial)[:, None]
+        take[:, ~is_off] = trials * per_trial
+        self._take = take.ravel()
+        self._minus_ones = np.full(trials * width, -1.0)
 
-    def at(self, m: int) -> tuple[sp.csr_matrix, NDArray[np.float64]]:
-        """(W(m), d̃(m)): delivered adjacency and delivered degrees (a_ij = 1)."""
-        theta = drops.delivered_at(self._keys, self._thresh, m)
-        mask = theta.ravel() if self._take is None else np.take(theta, self._take)
+    def at(self, m: int) -> sp.csr_matrix:
+        """L̃(m) for step m (a pure function of m)."""
+        theta = drops.delivered_at(self._keys, self._thresh, m).ravel()
+        mask = np.take(np.append(theta, True), self._take)
         indices = np.compress(mask, self._indices)
         counts = np.add.reduceat(mask.view(np.uint8), self._row_start, dtype=self._idx)
         indptr = np.zeros(counts.size + 1, dtype=self._idx)
         np.cumsum(counts, out=indptr[1:])
-        w = sp.csr_matrix((self._ones[: indices.size], indices, indptr), shape=self._shape)
-        return w, counts.astype(np.float64)
+        data = self._minus_ones[: indices.size].copy()
+        data[indptr[:-1]] = counts - 1  # the diagonal slot: d̃_i = delivered senders of row i
+        return sp.csr_matrix((data, indices, indptr), shape=self._shape)
 
 
 def simulate(
@@ -114,7 +133,7 @@ def simulate(
     r_pred1 = per_row(params.r_pred0)
     line = DelayLine(tau, (rows, n)) if tau > 0 else None
     ref = ReferenceModel(seed, trial_of, agent_of, per_row(params.r0), h, phi, psi)
-    links = _DeliveredLinks(params, trials, seed)
+    laplacian = _DeliveredLaplacian(params, trials, seed)
     use_kf, use_pred = mode.uses_kalman, mode.uses_predictor and tau > 0
 
     rec_x = np.empty((steps, rows)) if record else None
@@ -127,15 +146,16 @@ def simulate(
     report_every = max(1, steps // 100)
     v_tab = np.zeros((0, n_agents))
     k_tab = 0
-    def draws(m: int) -> tuple[tuple[sp.csr_matrix, NDArray], tuple[NDArray, NDArray]]:
-        return links.at(m), ref.noise(m)
+
+    def draws(m: int) -> tuple[sp.csr_matrix, tuple[NDArray, NDArray]]:
+        return laplacian.at(m), ref.noise(m)
 
     # The draws are pure functions of the step (DESIGN §3), so a second thread prepares step m+1's
     # delivered links and noise while this one computes step m (numpy releases the GIL).
     pool = ThreadPoolExecutor(max_workers=1)
     upcoming = pool.submit(draws, 0)
     for m in range(steps):
-        (w, deg), noise = upcoming.result()
+        lap, noise = upcoming.result()
         if m + 1 < steps:
             upcoming = pool.submit(draws, m + 1)
         if m + tau >= k_tab + len(v_tab):  # tabulate v(k) for k in [m − 1, m + CHUNK + τ)
@@ -168,9 +188,7 @@ def simulate(
             rec_rh[m] = r_est
             if rec_st is not None:
                 rec_st[m] = x
-        cons = w @ x_out  # Σ_j θ_ij x̂_j
-        np.multiply(x_out, deg[:, None], out=u_new)
-        np.subtract(u_new, cons, out=cons)  # Σ_j θ_ij (x̂_i − x̂_j)
+        cons = lap @ x_out  # Σ_j θ_ij a_ij (x̂_i − x̂_j)
         decide(x_out, r_out, cons, params.eps, params.alpha, out=u_new)  # eq4-1
         if line is None:
             x += u_new
