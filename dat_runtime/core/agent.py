@@ -51,11 +51,18 @@ class AgentCore:
     def _v(self, k0: int, k1: int) -> NDArray[np.float64]:
         return self._schedule.values(np.arange(k0, k1))
 
-    def predict(self, m: int, z: float) -> NDArray[np.float64]:
-        """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m)."""
+    def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
+        """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m).
+
+        ``z = None``: no measurement this step (an external sensor was silent); the Kalman filter
+        only predicts, and the filter-less modes keep their last value.
+        """
         p, tau = self._p, self._p.tau
         if not self.mode.uses_kalman:
-            self.r_est = z / self._h
+            if z is not None:
+                self.r_est = z / self._h
+            elif self.r_est != self.r_est:  # nothing measured yet: start from the initial estimate
+                self.r_est = self.kf.r_hat
         elif m >= 1:
             self.r_est = self.kf.step(float(self._v(m - 1, m)[0]), z)  # eq4-4
         else:

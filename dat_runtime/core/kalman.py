@@ -82,8 +82,11 @@ class ScalarKalman:
         """Kalman gain k(k) of the last update."""
         return float(self._kf.K[0, 0])
 
-    def step(self, v_prev: float, z: float) -> float:
-        """eq4-4:a–b (predict with v(k)), then eq4-4:c–e (update with z(k+1)); returns r̂(k+1)."""
+    def step(self, v_prev: float, z: float | None) -> float:
+        """eq4-4:a–b (predict with v(k)), then eq4-4:c–e (update with z(k+1)); returns r̂(k+1).
+
+        ``z = None`` (no measurement arrived) keeps the prior: r̂(k+1) = r̂⁻(k+1), p(k+1) = p⁻(k+1).
+        """
         self._kf.predict(u=np.array([[v_prev]]))
-        self._kf.update(np.array([[z]]))
+        self._kf.update(None if z is None else np.array([[z]]))
         return self.r_hat

@@ -1,0 +1,1 @@
+"""The networked runtime: agent loop, clocks, sensors, telemetry, monitor, launcher, router."""

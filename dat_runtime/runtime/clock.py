@@ -1,0 +1,63 @@
+"""Step clocks (DESIGN §4).
+
+- :class:`Lockstep`: step m+1 starts once step m's messages from every live neighbour were delivered
+  or given up on; no deadlines.  The same seed gives the same run as the simulator.
+- :class:`Realtime`: a fixed period from a common start epoch (wall clock, so processes on several
+  machines agree).  Step m starts at ``epoch + m·period``; a neighbour's message not in by
+  ``epoch + m·period + collect_fraction·period`` counts as a real drop.  An agent that falls behind
+  starts the next step at once and counts the overrun.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+__all__ = ["Clock", "Lockstep", "Realtime"]
+
+
+class Clock:
+    """Yields steps and, per step, the collect deadline (``time.monotonic()`` instant or None)."""
+
+    overruns: int = 0
+
+    def steps(self, count: int) -> Iterator[int]:
+        raise NotImplementedError
+
+    def deadline(self, m: int) -> float | None:
+        raise NotImplementedError
+
+
+class Lockstep(Clock):
+    def steps(self, count: int) -> Iterator[int]:
+        return iter(range(count))
+
+    def deadline(self, m: int) -> float | None:
+        return None
+
+
+class Realtime(Clock):
+    def __init__(self, period_s: float, epoch: float, collect_fraction: float = 0.8) -> None:
+        if period_s <= 0:
+            raise ValueError("the realtime period must be > 0")
+        if not 0 < collect_fraction <= 1:
+            raise ValueError("collect_fraction must be in (0, 1]")
+        self.period = period_s
+        self.epoch = epoch  # time.time() seconds
+        self.fraction = collect_fraction
+        # translate the wall-clock epoch to the monotonic clock once
+        self._mono_epoch = time.monotonic() + (epoch - time.time())
+        self.overruns = 0
+
+    def steps(self, count: int) -> Iterator[int]:
+        for m in range(count):
+            start = self._mono_epoch + m * self.period
+            wait = start - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            elif m > 0 and -wait > self.period * self.fraction:
+                self.overruns += 1
+            yield m
+
+    def deadline(self, m: int) -> float | None:
+        return self._mono_epoch + (m + self.fraction) * self.period

@@ -1,0 +1,68 @@
+"""Where an agent's measurement z_i(m) comes from.
+
+- :class:`SimulatedSensor`: the paper's reference model (eq3-4), counter-based noise, so a run is
+  reproducible and equals the simulator's trial 0.
+- :class:`ExternalSensor`: measurements published by any program on the agent's measurement key
+  (``dat/<run>/agent/<i>/measurement``, codec kind MEASUREMENT, one value).  The agent uses the
+  newest measurement with step ≤ m; with none new, its Kalman filter only predicts (no update).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dat_runtime.core.network import agent_sensor
+from dat_runtime.core.params import Params
+
+__all__ = ["SimulatedSensor", "ExternalSensor"]
+
+
+class SimulatedSensor:
+    """z_i(m) = h_i r_i(m) + ϑ_i(m) of the simulated reference; knows the true r_i(m)."""
+
+    def __init__(self, params: Params, agent_id: int, seed: int) -> None:
+        self._model = agent_sensor(params, agent_id, seed)
+        self._schedule = params.inputs[agent_id]
+        self._noise: tuple | None = None
+
+    def read(self, m: int) -> tuple[float | None, float]:
+        """(z(m), r(m))."""
+        self._noise = self._model.noise(m)
+        return float(self._model.measure(m, self._noise)[0]), float(self._model.r[0])
+
+    def advance(self, m: int) -> None:
+        self._model.advance(m, self._schedule.values(np.array([m])), self._noise)
+
+
+class ExternalSensor:
+    """The newest externally published z_i with step ≤ m; the true reference is unknown (NaN)."""
+
+    def __init__(self) -> None:
+        self._pending: dict[int, float] = {}
+        self._last_used = -1
+        self.received = 0
+        self.stale = 0
+
+    def offer(self, step: int, z: float) -> None:
+        """Called by the transport when a measurement arrives."""
+        if step <= self._last_used:
+            self.stale += 1
+            return
+        self._pending[step] = z
+        self.received += 1
+
+    def read(self, m: int) -> tuple[float | None, float]:
+        ready = [s for s in self._pending if s <= m]
+        if not ready:
+            return None, math.nan
+        newest = max(ready)
+        z = self._pending[newest]
+        for s in ready:
+            del self._pending[s]
+        self._last_used = newest
+        return z, math.nan
+
+    def advance(self, m: int) -> None:
+        pass
