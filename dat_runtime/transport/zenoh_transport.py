@@ -1,0 +1,438 @@
+"""Zenoh transport: one agent's publisher, neighbour subscribers and liveliness (DESIGN §4).
+
+Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
+
+- FIFO-channel subscribers on each neighbour's ``predicted`` key, declared first;
+- a FIFO-channel liveliness subscriber on ``dat/<run>/alive/*`` (with history);
+- optionally (``measurements=True``) a FIFO-channel subscriber on its own ``measurement`` key,
+  drained by :meth:`ZenohTransport.drain_measurements`;
+- publishers on its own ``predicted`` and ``telemetry`` keys with ``CongestionControl.BLOCK``
+  (the default, DROP, silently loses messages under load; here loss may only come from the shim);
+- its liveliness token ``dat/<run>/alive/<i>``, declared **last**, so a neighbour that sees the
+  token knows i's subscribers exist.
+
+``wait_ready(timeout)`` is the start barrier: every neighbour's token is seen and the prediction
+publisher has matching subscribers (a put right after a remote subscriber appears can be lost).
+
+``collect(m)`` (lockstep) drains the subscribers and waits, polling with a short back-off, until
+every live neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
+SIGKILL: ~ms; a hung process: after the session lease) or that stays silent for ``timeout``
+seconds is given up on for this step and counted as ``lost``.  Messages for later steps are kept
+for their step; messages for closed steps are counted as ``late``; payloads that fail validation
+(including a step more than ``window`` away) as ``invalid``.  ``collect(m, deadline=t)``
+(realtime) waits at most until ``time.monotonic() >= t``; whatever is missing then is lost.
+
+Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
+agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
+
+Peer mode needs a direct link between neighbours (peers do not forward for each other): give
+each agent a ``listen`` endpoint and let it ``connect`` to its neighbours' endpoints, or connect
+every agent to a router (a Python session in router mode works; no zenohd needed).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from dat_runtime.errors import CodecError, ConfigError, TransportError
+from dat_runtime.transport import codec, keys
+from dat_runtime.transport.base import Inbox, LinkCounters
+
+__all__ = [
+    "Mode",
+    "make_config",
+    "loopback",
+    "free_tcp_ports",
+    "ZenohTransport",
+]
+
+Mode = Literal["peer", "client", "router"]
+
+
+def loopback(port: int) -> str:
+    """The loopback TCP endpoint ``tcp/127.0.0.1:<port>``."""
+    return f"tcp/127.0.0.1:{int(port)}"
+
+
+def free_tcp_ports(count: int) -> list[int]:
+    """``count`` distinct TCP ports on 127.0.0.1 that were free a moment ago (tests, benches)."""
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _insert(config: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as e:
+        raise ConfigError(f"zenoh config {key} = {value!r}: {e}") from None
+
+
+def make_config(
+    *,
+    mode: Mode = "peer",
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    config_file: str | Path | None = None,
+    multicast_scouting: bool = False,
+    connect_retry: bool | None = None,
+    connect_timeout_ms: int = 10_000,
+    retry_period_ms: tuple[int, int] = (100, 1_000),
+    lease_ms: int | None = None,
+    options: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """Build a ``zenoh.Config`` from typed arguments.
+
+    - ``config_file``: start from this JSON5 file instead of the defaults; the other arguments
+      are applied on top of it (``listen`` / ``connect`` only when non-empty).
+    - ``multicast_scouting``: off by default (one host, no multicast; peers are given endpoints).
+    - ``connect_retry``: keep trying the ``connect`` endpoints for ``connect_timeout_ms`` (−1:
+      forever) with back-off ``retry_period_ms = (initial, max)``.  Default: on for clients
+      (a client started before its router would otherwise exit at once), off otherwise.
+    - ``lease_ms``: session lease; a hung peer's liveliness token disappears after it (10 s
+      default in Zenoh; 1 s makes a stuck neighbour count as gone quickly).
+    - ``options``: any further ``{"path/in/config": value}`` pairs (values as Python objects).
+
+    Raises ConfigError for invalid values (Zenoh rejects unknown keys).
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    if config_file is not None:
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as e:
+            raise ConfigError(f"zenoh config file {config_file}: {e}") from None
+    else:
+        config = zenoh.Config()
+    _insert(config, "mode", mode)
+    _insert(config, "scouting/multicast/enabled", bool(multicast_scouting))
+    if listen:
+        _insert(config, "listen/endpoints", list(listen))
+    if connect:
+        _insert(config, "connect/endpoints", list(connect))
+    if connect_retry is None:
+        connect_retry = mode == "client"
+    if connect_retry:
+        init, top = retry_period_ms
+        _insert(config, "connect/timeout_ms", int(connect_timeout_ms))
+        _insert(config, "connect/exit_on_failure", False)
+        _insert(
+            config,
+            "connect/retry",
+            {"period_init_ms": int(init), "period_max_ms": int(top), "period_increase_factor": 2},
+        )
+    if lease_ms is not None:
+        if lease_ms <= 0:
+            raise ConfigError(f"lease_ms must be positive, got {lease_ms}")
+        _insert(config, "transport/link/tx/lease", int(lease_ms))
+    for key, value in (options or {}).items():
+        _insert(config, key, value)
+    return config
+
+
+class ZenohTransport:
+    """One agent's Transport over a Zenoh session (see the module docstring)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        *,
+        run: str,
+        agent: int,
+        neighbours: Iterable[int],
+        n: int,
+        timeout: float = 5.0,
+        window: int = 1024,
+        capacity: int = 1024,
+        poll: tuple[float, float] = (1e-5, 5e-4),
+        measurements: bool = False,
+        own_session: bool = False,
+    ) -> None:
+        keys.validate_run(run)
+        nb = tuple(sorted(set(neighbours)))
+        if agent in nb:
+            raise ConfigError(f"agent {agent} lists itself as a neighbour")
+        if n < 1:
+            raise ConfigError(f"n must be >= 1, got {n}")
+        if timeout <= 0 or window < 1 or capacity < 1:
+            raise ConfigError("timeout must be > 0, window and capacity >= 1")
+        self._session = session
+        self._own_session = own_session
+        self._run = run
+        self._run_id = codec.run_id(run)
+        self._agent = agent
+        self._neighbours = nb
+        self._n = n
+        self.timeout = float(timeout)
+        self._window = window
+        self._poll = poll
+        self._counters = {j: LinkCounters() for j in nb}
+        self._pending: dict[int, dict[int, NDArray[np.float64]]] = {j: {} for j in nb}
+        self._alive: set[int] = set()
+        self._step = 0  # the step messages are validated against while draining
+        self._closed = False
+        self._meas_sub: Any = None
+        self.measurement_invalid = 0  # measurement payloads that failed validation
+        fifo = zenoh.handlers.FifoChannel
+        block = zenoh.CongestionControl.BLOCK
+        try:
+            self._subs = {
+                j: session.declare_subscriber(keys.predicted(run, j), fifo(capacity)) for j in nb
+            }
+            if measurements:
+                self._meas_sub = session.declare_subscriber(
+                    keys.measurement(run, agent), fifo(capacity)
+                )
+            self._live_sub = session.liveliness().declare_subscriber(
+                keys.all_alive(run), fifo(capacity), history=True
+            )
+            self._pub = session.declare_publisher(
+                keys.predicted(run, agent), congestion_control=block
+            )
+            self._tel_pub = session.declare_publisher(
+                keys.telemetry(run, agent), congestion_control=block
+            )
+            self._token = session.liveliness().declare_token(keys.alive(run, agent))
+        except zenoh.ZError as e:
+            self.close()
+            raise TransportError(f"agent {agent}: declaring Zenoh entities failed: {e}") from None
+
+    @classmethod
+    def open(cls, config: zenoh.Config, **kwargs: Any) -> ZenohTransport:
+        """Open a session from ``config`` and build a transport owning it (closed by ``close``).
+
+        Keyword arguments are those of the constructor (``run``, ``agent``, ``neighbours``,
+        ``n``, ...).
+        """
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as e:
+            raise TransportError(f"opening the Zenoh session failed: {e}") from None
+        try:
+            return cls(session, own_session=True, **kwargs)
+        except BaseException:
+            session.close()
+            raise
+
+    # -- properties ------------------------------------------------------------------------------
+
+    @property
+    def agent(self) -> int:
+        """This agent's id."""
+        return self._agent
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        """Neighbour ids, sorted."""
+        return self._neighbours
+
+    @property
+    def n(self) -> int:
+        """Number of stages."""
+        return self._n
+
+    @property
+    def run_id(self) -> int:
+        """The run id carried in every header."""
+        return self._run_id
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The underlying session."""
+        return self._session
+
+    def alive(self) -> frozenset[int]:
+        """Neighbours whose liveliness token is currently seen."""
+        self._poll_liveliness()
+        return frozenset(self._alive)
+
+    # -- start barrier ---------------------------------------------------------------------------
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Block until every neighbour is alive and the publisher has matching subscribers.
+
+        Raises TransportError on timeout, naming the missing neighbours.
+        """
+        end = time.monotonic() + timeout
+        while True:
+            self._poll_liveliness()
+            missing = [j for j in self._neighbours if j not in self._alive]
+            matching = not self._neighbours or self._pub.matching_status.matching
+            if not missing and matching:
+                return
+            if time.monotonic() >= end:
+                raise TransportError(
+                    f"agent {self._agent}: not ready after {timeout} s (neighbours not seen: "
+                    f"{missing}, publisher matching: {matching})"
+                )
+            time.sleep(0.002)
+
+    # -- per step --------------------------------------------------------------------------------
+
+    def publish(self, step: int, predicted: NDArray[np.float64]) -> None:
+        """Publish x̂_i(m+τ|m), shape (n,), for step ``step``."""
+        if np.shape(predicted) != (self._n,):
+            shape = np.shape(predicted)
+            raise TransportError(f"prediction of shape {shape}, expected ({self._n},)")
+        self._pub.put(codec.encode_prediction(self._run_id, self._agent, step, predicted))
+
+    def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
+        """Publish a telemetry vector (any length) for the monitor."""
+        self._tel_pub.put(
+            codec.encode(codec.Kind.TELEMETRY, self._run_id, self._agent, step, self._n, values)
+        )
+
+    def collect(self, step: int, deadline: float | None = None) -> Inbox:
+        """Neighbours' step-``step`` predictions (lockstep, or realtime with a deadline)."""
+        if self._closed:
+            raise TransportError("collect on a closed transport")
+        self._step = step
+        end = time.monotonic() + self.timeout if deadline is None else deadline
+        first, top = self._poll
+        pause = 0.0
+        waiting = self._neighbours
+        while True:
+            # liveliness first, then the queues: a message sent just before its sender's exit
+            # is still taken
+            self._poll_liveliness()
+            waiting = [j for j in waiting if not self._drain(j) and j in self._alive]
+            now = time.monotonic()
+            if not waiting or now >= end:
+                break
+            pause = min(max(pause * 2.0, first), top, end - now)
+            time.sleep(pause)
+        inbox: Inbox = {}
+        for j in self._neighbours:
+            pending = self._pending[j]
+            values = pending.pop(step, None)
+            if values is None:
+                self._counters[j].lost += 1
+            else:
+                self._counters[j].received += 1
+            inbox[j] = values
+            for s in [s for s in pending if s < step]:
+                del pending[s]
+        self._step = step + 1
+        return inbox
+
+    def counters(self) -> dict[int, LinkCounters]:
+        """A snapshot of the per-neighbour counters."""
+        return {j: c.copy() for j, c in self._counters.items()}
+
+    def drain_measurements(self, sink: Callable[[int, float], None]) -> int:
+        """Pass every queued external measurement z_i(step) to ``sink(step, z)``; return how many.
+
+        Needs ``measurements=True``.  A sensor publishes on ``keys.measurement(run, i)`` a
+        MEASUREMENT payload with agent id i, one value, and the step it belongs to; it must be
+        within ``window`` steps of the step being collected.  Invalid ones are counted in
+        ``measurement_invalid`` and skipped.
+        """
+        if self._meas_sub is None:
+            raise TransportError("this transport was built without measurements=True")
+        taken = 0
+        while (sample := self._meas_sub.try_recv()) is not None:
+            try:
+                msg = codec.decode(
+                    sample.payload.to_bytes(),
+                    kind=codec.Kind.MEASUREMENT,
+                    run=self._run_id,
+                    sender=self._agent,
+                    step=self._step,
+                    window=self._window,
+                )
+            except CodecError:
+                self.measurement_invalid += 1
+                continue
+            sink(msg.step, float(msg.values[0]))
+            taken += 1
+        return taken
+
+    # -- internals -------------------------------------------------------------------------------
+
+    def _drain(self, j: int) -> bool:
+        """Take every queued sample of neighbour j; True if j's current-step message is in."""
+        sub = self._subs[j]
+        pending = self._pending[j]
+        c = self._counters[j]
+        while (sample := sub.try_recv()) is not None:
+            try:
+                msg = codec.decode_prediction(
+                    sample.payload.to_bytes(),
+                    run=self._run_id,
+                    sender=j,
+                    step=self._step,
+                    window=self._window,
+                    n=self._n,
+                )
+            except CodecError:
+                c.invalid += 1
+                continue
+            if msg.step < self._step or msg.step in pending:
+                c.late += 1
+            else:
+                pending[msg.step] = msg.values
+        return self._step in pending
+
+    def _poll_liveliness(self) -> bool:
+        """Apply queued liveliness changes; True if any neighbour's state changed."""
+        changed = False
+        while (sample := self._live_sub.try_recv()) is not None:
+            try:
+                j = keys.agent_of(str(sample.key_expr), self._run)
+            except CodecError:
+                continue
+            if j not in self._counters:
+                continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                changed |= j not in self._alive
+                self._alive.add(j)
+            else:
+                changed |= j in self._alive
+                self._alive.discard(j)
+        return changed
+
+    # -- shutdown --------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare everything (token first, so neighbours stop waiting) and close an owned
+        session.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for name in ("_token", "_pub", "_tel_pub", "_live_sub", "_meas_sub"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                _undeclare(obj)
+        for sub in getattr(self, "_subs", {}).values():
+            _undeclare(sub)
+        if self._own_session:
+            self._session.close()
+
+    def __enter__(self) -> ZenohTransport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _undeclare(obj: Any) -> None:
+    try:
+        obj.undeclare()
+    except zenoh.ZError:
+        pass  # the session is already closed: nothing left to release
