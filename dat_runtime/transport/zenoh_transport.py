@@ -248,6 +248,11 @@ class ZenohTransport:
         return self._n
 
     @property
+    def run(self) -> str:
+        """The run name."""
+        return self._run
+
+    @property
     def run_id(self) -> int:
         """The run id carried in every header."""
         return self._run_id
