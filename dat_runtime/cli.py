@@ -209,6 +209,249 @@ def simulate(
     _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
 
 
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect",
+        help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447.",
+        show_default=False,
+    ),
+]
+ListenOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--listen",
+        help="Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.",
+        show_default=False,
+    ),
+]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--zenoh-config",
+        help="A Zenoh JSON5 config file to start from.",
+        envvar="ZENOH_CONFIG",
+        show_default=False,
+    ),
+]
+ZenohModeOpt = Annotated[
+    str, typer.Option("--zenoh-mode", help="peer (default) or client (connect to a router).")
+]
+AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
+
+
+def _network(connect, listen, zenoh_config, zenoh_mode):
+    from dat_runtime.runtime.process import Network
+
+    if zenoh_mode not in ("peer", "client"):
+        raise DatError(f"--zenoh-mode {zenoh_mode!r}: expected peer or client")
+    return Network(
+        mode=zenoh_mode,
+        listen=tuple(listen or ()),
+        connect=tuple(connect or ()),
+        config_file=str(zenoh_config) if zenoh_config else None,
+    )
+
+
+class _LiveLine:
+    """Live progress of a networked run on stderr: step, error ‖r̄ 1 − x^n‖ and the bound δ."""
+
+    def __init__(self, steps: int) -> None:
+        self.steps = steps
+        self.tty = sys.stderr.isatty()
+        self._last_tenth = -1
+
+    def __call__(self, live) -> None:
+        if live.step < 0:
+            return
+        text = (
+            f"step {live.step + 1}/{self.steps}  error {_fmt(live.error, 4)}  "
+            f"bound δ {_fmt(live.delta, 4)}"
+        )
+        if self.tty:
+            sys.stderr.write("\r" + text.ljust(70))
+            if live.step + 1 == self.steps:
+                sys.stderr.write("\n")
+        else:
+            tenth = (10 * (live.step + 1)) // self.steps
+            if tenth > self._last_tenth:
+                self._last_tenth = tenth
+                sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+
+@app.command()
+def agent(
+    config_path: ConfigArg = None,
+    agent_id: Annotated[int, typer.Option("--id", help="This agent's id (0-based).")] = ...,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    zenoh_mode: ZenohModeOpt = "peer",
+    sets: SetOpt = None,
+    allow_inadmissible: AllowOpt = False,
+    announce: AnnounceOpt = False,
+    wait_go: Annotated[bool, typer.Option("--wait-go", hidden=True)] = False,
+    expect_monitor: Annotated[
+        bool, typer.Option(help="Wait until a monitor subscribes to the telemetry before starting.")
+    ] = False,
+) -> None:
+    """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh."""
+    from dat_runtime.runtime.process import Stopped, agent_main, on_signals
+
+    on_signals()
+    cfg = _load(config_path, sets, {})
+    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    try:
+        res = agent_main(
+            cfg,
+            params,
+            agent_id,
+            _network(connect, listen, zenoh_config, zenoh_mode),
+            announce=announce,
+            wait_go=wait_go,
+            expect_monitor=expect_monitor,
+        )
+    except Stopped:
+        sys.exit(143)
+    c = res.counters
+    err_console.print(
+        f"agent {agent_id}: {res.steps_done} steps; received {c.received}, injected drops "
+        f"{c.injected_drops}, lost {c.lost}, late {c.late}, invalid {c.invalid}",
+        markup=False,
+        highlight=False,
+    )
+
+
+@app.command()
+def monitor(
+    config_path: ConfigArg = None,
+    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    zenoh_mode: ZenohModeOpt = "peer",
+    sets: SetOpt = None,
+    all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    idle_timeout: Annotated[
+        float, typer.Option(help="Give up after this many quiet seconds.")
+    ] = 30.0,
+    allow_inadmissible: AllowOpt = False,
+    announce: AnnounceOpt = False,
+) -> None:
+    """Collect every agent's telemetry, show progress, write the results directory."""
+    from dat_runtime import results
+    from dat_runtime.runtime.process import monitor_main, on_signals
+
+    on_signals()
+    cfg = _load(config_path, sets, {})
+    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
+    results.prepare_dir(out, overwrite)
+    asm, complete = monitor_main(
+        cfg,
+        params,
+        _network(connect, listen, zenoh_config, zenoh_mode),
+        out,
+        announce=announce,
+        idle_timeout_s=idle_timeout,
+        all_stages=all_stages,
+        progress=_LiveLine(cfg.run.steps),
+    )
+    if not complete:
+        err_console.print(
+            f"monitor: incomplete run, {asm.missing()} (step, agent) records missing",
+            markup=False,
+            highlight=False,
+        )
+    err_console.print(f"monitor: results written to {out}/", markup=False, highlight=False)
+
+
+@app.command()
+def router(
+    listen: ListenOpt = None,
+    connect: ConnectOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    announce: AnnounceOpt = False,
+) -> None:
+    """A Zenoh router in Python for runs across machines (agents use --zenoh-mode client)."""
+    from dat_runtime.runtime.process import Network, on_signals, router_main
+
+    on_signals()
+    router_main(
+        Network(
+            mode="router",
+            listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
+            connect=tuple(connect or ()),
+            config_file=str(zenoh_config) if zenoh_config else None,
+        ),
+        announce=announce,
+    )
+
+
+@app.command()
+def run(
+    config_path: ConfigArg = None,
+    sets: SetOpt = None,
+    steps: Annotated[int | None, typer.Option(help="Steps T.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of every random draw.")] = None,
+    stages: Annotated[int | None, typer.Option(help="Number of stages n.")] = None,
+    clock: Annotated[
+        str | None, typer.Option(help="lockstep | realtime.", show_default=False)
+    ] = None,
+    period_ms: Annotated[float | None, typer.Option(help="Realtime step period.")] = None,
+    all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    allow_inadmissible: AllowOpt = False,
+) -> None:
+    """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
+    from dat_runtime import results
+    from dat_runtime.runtime.launcher import launch
+
+    cfg = _load(
+        config_path,
+        sets,
+        {
+            "run.steps": steps,
+            "run.seed": seed,
+            "algorithm.stages": stages,
+            "runtime.clock": f'"{clock}"' if clock else None,
+            "runtime.period_ms": period_ms,
+        },
+    )
+    if allow_inadmissible:
+        cfg = config.from_dict(
+            {
+                **cfg.model_dump(mode="json"),
+                "algorithm": {**cfg.algorithm.model_dump(), "allow_inadmissible": True},
+            }
+        )
+    params = config.resolve(cfg)
+    out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
+    results.prepare_dir(out, overwrite)
+    res = launch(cfg, params, out, all_stages=all_stages)
+    summary = results.read_summary(out)
+    from dat_runtime.results import Final
+
+    final = Final(
+        **summary["final"]
+        | {k: (float("nan") if v is None else v) for k, v in summary["final"].items()}
+    )
+    _print_summary(
+        final, params, f"run ({cfg.runtime.clock})", 1, cfg.run.steps, res.elapsed_s, out
+    )
+    net = summary["network"]["per_agent"]
+    out_console.print(
+        f"network: injected drops {sum(net['injected_drops'])}, lost {sum(net['lost'])}, "
+        f"late {sum(net['late'])}, invalid {sum(net['invalid'])}; "
+        f"missing telemetry {summary['network']['missing_telemetry']}",
+        markup=False,
+        highlight=False,
+    )
+
+
 def _print_summary(
     final: Any, params: Any, mode: str, trials: int, steps: int, elapsed: float, out: Path
 ) -> None:

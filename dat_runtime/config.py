@@ -7,6 +7,7 @@ message names the field and the reason.
 
 from __future__ import annotations
 
+import json
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -202,6 +203,38 @@ class RunConfig(_Model):
     seed: int = Field(0, ge=0)
 
 
+class BurstConfig(_Model):
+    """Gilbert–Elliott bursty loss on the neighbour channels, on top of θ (beyond the paper)."""
+
+    p_good_to_bad: Probability
+    p_bad_to_good: float = Field(gt=0, le=1)
+    loss_good: float = Field(0.0, ge=0, le=1)
+    loss_bad: float = Field(1.0, ge=0, le=1)
+
+
+class RuntimeConfig(_Model):
+    """The networked runtime (``run``, ``agent``, ``monitor``)."""
+
+    run: str = "dat"
+    """Run name: every key is under dat/<run>/."""
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    period_ms: float = Field(20.0, gt=0)
+    """Realtime step period."""
+    collect_fraction: float = Field(0.8, gt=0, le=1)
+    """Realtime: neighbours' messages must be in by this fraction of the period."""
+    timeout_s: float = Field(10.0, gt=0)
+    """Lockstep: a live neighbour silent for this long counts as lost for the step."""
+    ready_timeout_s: float = Field(60.0, gt=0)
+    """How long an agent waits for its neighbours (and the monitor) before starting."""
+    sensor: Literal["simulated", "external"] = "simulated"
+    """external: z_i is read from dat/<run>/agent/<i>/measurement."""
+    latency: int = Field(0, ge=0)
+    """Extra neighbour latency d in steps (beyond the paper: predictions arrive d steps late)."""
+    burst: BurstConfig | None = None
+    lease_ms: int = Field(1000, ge=100)
+    """Zenoh session lease: a hung process counts as gone after this."""
+
+
 class SimulateConfig(_Model):
     trials: int = Field(100, ge=1)
     mode: Mode = Mode.FULL
@@ -215,6 +248,7 @@ class Config(_Model):
     init: InitConfig = InitConfig()
     run: RunConfig = RunConfig()
     simulate: SimulateConfig = SimulateConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
 
 
 # ------------------------------------------------------------------------------------- loading
@@ -263,8 +297,11 @@ def from_dict(data: dict[str, Any]) -> Config:
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML config file (``.json`` files, as the launcher writes them, are read as JSON)."""
     path = Path(path)
     try:
+        if path.suffix == ".json":
+            return json.loads(path.read_text())
         with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
@@ -273,6 +310,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path}: invalid JSON: {err}") from None
 
 
 def default_dict() -> dict[str, Any]:

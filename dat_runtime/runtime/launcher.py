@@ -1,0 +1,178 @@
+"""``dat-runtime run``: N agent processes and the monitor on one host, started, run and stopped.
+
+Every child is a fresh interpreter (:mod:`subprocess`; never ``fork`` after Zenoh is loaded).  The
+monitor listens on one loopback port and each agent on its own; agent i connects to the monitor and
+to its neighbours j < i, so every graph link is a direct peer link and no router is needed.  The
+sequence:
+
+1. the monitor starts and prints ``READY`` once it subscribes to the telemetry;
+2. the agents start; each prints ``READY`` once its neighbours and the monitor are matched;
+3. the launcher writes ``GO <epoch>`` to every agent (the realtime clock's common start);
+4. the agents run their steps and exit; the monitor writes the results directory and exits.
+
+On Ctrl-C, a child's failure or a time-out every child is stopped (SIGTERM, then SIGKILL), so
+nothing is left running.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dat_runtime import config as cfg_mod
+from dat_runtime.core.params import Params
+from dat_runtime.errors import DatError, TransportError
+from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+
+__all__ = ["Launch", "launch"]
+
+
+@dataclass
+class _Child:
+    name: str
+    proc: subprocess.Popen[str]
+    ready: threading.Event = field(default_factory=threading.Event)
+    lines: list[str] = field(default_factory=list)
+
+    def pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            line = line.strip()
+            self.lines.append(line)
+            if line == "READY":
+                self.ready.set()
+
+
+@dataclass
+class Launch:
+    out: Path
+    agents_ok: int
+    returncodes: dict[str, int]
+    elapsed_s: float
+
+
+def _python() -> list[str]:
+    return [sys.executable, "-m", "dat_runtime"]
+
+
+def _spawn(name: str, args: list[str], env: dict[str, str]) -> _Child:
+    proc = subprocess.Popen(
+        _python() + args,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,  # Ctrl-C in the terminal reaches the launcher only
+    )
+    child = _Child(name, proc)
+    threading.Thread(target=child.pump, name=f"pump-{name}", daemon=True).start()
+    return child
+
+
+def _stop_all(children: list[_Child], grace_s: float = 5.0) -> None:
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for c in children:
+        try:
+            c.proc.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def _wait_ready(children: list[_Child], timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    for c in children:
+        while not c.ready.wait(0.05):
+            if c.proc.poll() is not None:
+                raise TransportError(
+                    f"{c.name} exited with status {c.proc.returncode} while starting"
+                )
+            if time.monotonic() > end:
+                raise TransportError(f"{c.name} was not ready after {timeout_s:g} s")
+
+
+def launch(
+    cfg: cfg_mod.Config,
+    params: Params,
+    out: Path,
+    *,
+    all_stages: bool = False,
+    extra_env: dict[str, str] | None = None,
+) -> Launch:
+    """Run the whole thing; returns when the monitor has written the results."""
+    out.mkdir(parents=True, exist_ok=True)
+    run_cfg = out / "config.json"
+    run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
+    n_agents = params.n_agents
+    ports = free_tcp_ports(n_agents + 1)
+    monitor_ep = loopback(ports[0])
+    agent_ep = [loopback(p) for p in ports[1:]]
+    env = {**os.environ, **(extra_env or {})}
+    ready_timeout = cfg.runtime.ready_timeout_s
+
+    children: list[_Child] = []
+    t0 = time.monotonic()
+    try:
+        monitor_args = [
+            "monitor",
+            str(run_cfg),
+            "--listen",
+            monitor_ep,
+            "--out",
+            str(out),
+            "--announce",
+            "--overwrite",
+        ]
+        if all_stages:
+            monitor_args.append("--all-stages")
+        monitor = _spawn("monitor", monitor_args, env)
+        children.append(monitor)
+        _wait_ready([monitor], ready_timeout)
+        agents = []
+        for i in range(n_agents):
+            connect = [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]
+            args = [
+                "agent",
+                str(run_cfg),
+                "--id",
+                str(i),
+                "--listen",
+                agent_ep[i],
+                "--announce",
+                "--wait-go",
+                "--expect-monitor",
+            ]
+            for ep in connect:
+                args += ["--connect", ep]
+            agents.append(_spawn(f"agent {i}", args, env))
+        children.extend(agents)
+        _wait_ready(agents, ready_timeout)
+        epoch = time.time() + 0.2
+        for a in agents:
+            assert a.proc.stdin is not None
+            a.proc.stdin.write(f"GO {epoch!r}\n")
+            a.proc.stdin.flush()
+        codes: dict[str, int] = {}
+        for a in agents:
+            codes[a.name] = a.proc.wait()
+        failed = [n for n, c in codes.items() if c != 0]
+        codes["monitor"] = monitor.proc.wait(timeout=60 + cfg.runtime.timeout_s)
+        if codes["monitor"] != 0:
+            raise TransportError(f"the monitor exited with status {codes['monitor']}")
+        if failed:
+            raise TransportError(f"{', '.join(failed)} failed (exit status {codes[failed[0]]})")
+        return Launch(out, n_agents - len(failed), codes, time.monotonic() - t0)
+    except (KeyboardInterrupt, DatError, subprocess.TimeoutExpired):
+        raise
+    finally:
+        _stop_all(children)

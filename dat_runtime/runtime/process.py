@@ -1,0 +1,316 @@
+"""The three long-running processes: an agent, the monitor and a router (DESIGN §4).
+
+Each is started on its own (``dat-runtime agent|monitor|router``) or by the launcher
+(``dat-runtime run``).  With ``announce=True`` a process prints one protocol line on stdout when
+it is ready (``READY``) and, for agents, then waits for ``GO <epoch>`` on stdin, so a launcher can
+start every agent at once on a common epoch.  Everything meant for people goes to stderr.
+
+SIGTERM and SIGINT end a process cleanly: the Zenoh session is closed (no exit hang, NOTES.md), the
+monitor still writes what it has.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from dat_runtime import config as cfg_mod
+from dat_runtime.core.agent import AgentCore
+from dat_runtime.core.params import Mode, Params
+from dat_runtime.errors import CodecError, ConfigError, TransportError
+from dat_runtime.runtime.agent import AgentResult, run_agent
+from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
+from dat_runtime.runtime.monitor import TraceAssembler
+from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
+from dat_runtime.transport import codec, keys
+from dat_runtime.transport.shim import FaultShim, GilbertElliott
+from dat_runtime.transport.zenoh_transport import Mode as ZMode
+from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
+
+__all__ = ["Network", "Stopped", "agent_main", "monitor_main", "router_main", "on_signals"]
+
+
+class Stopped(Exception):
+    """SIGTERM or SIGINT arrived."""
+
+
+def on_signals() -> None:
+    """Turn SIGTERM and SIGINT into :class:`Stopped` in the main thread."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Stopped(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+@dataclass(frozen=True)
+class Network:
+    """Where a process's Zenoh session listens and connects."""
+
+    mode: ZMode = "peer"
+    listen: Sequence[str] = ()
+    connect: Sequence[str] = ()
+    config_file: str | None = None
+
+    def zenoh_config(self, lease_ms: int | None = None) -> zenoh.Config:
+        return make_config(
+            mode=self.mode,
+            listen=self.listen,
+            connect=self.connect,
+            config_file=self.config_file,
+            lease_ms=lease_ms,
+        )
+
+
+def _say(text: str) -> None:
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
+def _announce(line: str) -> None:
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
+def _wait_go() -> float:
+    """Block until the launcher writes ``GO <epoch>``; returns the epoch (time.time() seconds)."""
+    line = sys.stdin.readline()
+    parts = line.split()
+    if len(parts) != 2 or parts[0] != "GO":
+        raise TransportError(f"expected 'GO <epoch>' from the launcher, got {line!r}")
+    return float(parts[1])
+
+
+def _clock(rt: cfg_mod.RuntimeConfig, epoch: float | None) -> Clock:
+    if rt.clock == "lockstep":
+        return Lockstep()
+    if epoch is None:
+        epoch = math.ceil(time.time()) + 1.0
+    return Realtime(rt.period_ms / 1000.0, epoch, rt.collect_fraction)
+
+
+class _MeasurementFeed:
+    """External sensor: drains the measurement subscriber into an :class:`ExternalSensor`."""
+
+    def __init__(self, session: zenoh.Session, run: str, agent: int) -> None:
+        self.sensor = ExternalSensor()
+        self.invalid = 0
+        self._run_id = codec.run_id(run)
+        self._agent = agent
+        self._sub = session.declare_subscriber(
+            keys.measurement(run, agent), zenoh.handlers.FifoChannel(1024)
+        )
+
+    def _drain(self) -> None:
+        while (sample := self._sub.try_recv()) is not None:
+            try:
+                msg = codec.decode(
+                    sample.payload.to_bytes(),
+                    kind=codec.Kind.MEASUREMENT,
+                    run=self._run_id,
+                    sender=self._agent,
+                    step=2**62,
+                    window=2**62,
+                )
+            except CodecError:
+                self.invalid += 1
+                continue
+            self.sensor.offer(msg.step, float(msg.values[0]))
+
+    def read(self, m: int) -> tuple[float | None, float]:
+        self._drain()
+        return self.sensor.read(m)
+
+    def advance(self, m: int) -> None:
+        pass
+
+
+def agent_main(
+    cfg: cfg_mod.Config,
+    params: Params,
+    agent_id: int,
+    net: Network,
+    *,
+    announce: bool = False,
+    wait_go: bool = False,
+    expect_monitor: bool = False,
+    mode: Mode = Mode.FULL,
+) -> AgentResult:
+    """Run one agent to the end of the run (or until a signal); returns what it did."""
+    if not 0 <= agent_id < params.n_agents:
+        raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")
+    rt = cfg.runtime
+    keys.validate_run(rt.run)
+    neighbours = params.neighbours(agent_id)
+    transport = ZenohTransport.open(
+        net.zenoh_config(rt.lease_ms),
+        run=rt.run,
+        agent=agent_id,
+        neighbours=[j for j, _ in neighbours],
+        n=params.stages,
+        timeout=rt.timeout_s,
+    )
+    try:
+        feed = None
+        if rt.sensor == "external":
+            feed = _MeasurementFeed(transport.session, rt.run, agent_id)
+        transport.wait_ready(rt.ready_timeout_s)
+        if expect_monitor:
+            transport.wait_telemetry_ready(rt.ready_timeout_s)
+        if announce:
+            _announce("READY")
+        epoch = _wait_go() if wait_go else None
+        burst = rt.burst and GilbertElliott(**rt.burst.model_dump())
+        shim = FaultShim(
+            transport,
+            seed=cfg.run.seed,
+            drop_prob=dict(neighbours),
+            model=params.drop_model,
+            latency=rt.latency,
+            burst=burst,
+        )
+        sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
+        return run_agent(
+            AgentCore(params, agent_id, mode), shim, _clock(rt, epoch), sensor, cfg.run.steps
+        )
+    finally:
+        transport.close()
+
+
+def monitor_main(
+    cfg: cfg_mod.Config,
+    params: Params,
+    net: Network,
+    out: Path,
+    *,
+    announce: bool = False,
+    idle_timeout_s: float = 30.0,
+    all_stages: bool = False,
+    progress: Any = None,
+) -> tuple[TraceAssembler, bool]:
+    """Collect telemetry until every step of every agent is in, the agents are all gone and quiet,
+    nothing arrived for ``idle_timeout_s``, or a signal; write the results directory.
+
+    Returns the assembler and whether the run was complete.
+    """
+    rt = cfg.runtime
+    keys.validate_run(rt.run)
+    steps = cfg.run.steps
+    asm = TraceAssembler(params, steps)
+    run_id = codec.run_id(rt.run)
+    session = zenoh.open(net.zenoh_config(rt.lease_ms))
+    stopped = False
+    try:
+        sub = session.declare_subscriber(
+            keys.all_telemetry(rt.run), zenoh.handlers.FifoChannel(65536)
+        )
+        live = session.liveliness().declare_subscriber(
+            keys.all_alive(rt.run), zenoh.handlers.FifoChannel(1024), history=True
+        )
+        if announce:
+            _announce("READY")
+        seen: set[int] = set()
+        alive: set[int] = set()
+        last_data = time.monotonic()
+        last_report = 0.0
+        try:
+            while not asm.done():
+                got = False
+                while (sample := sub.try_recv()) is not None:
+                    got = True
+                    _take_telemetry(asm, sample, run_id, rt.run, steps)
+                while (tok := live.try_recv()) is not None:
+                    try:
+                        j = keys.agent_of(str(tok.key_expr), rt.run)
+                    except (CodecError, ConfigError):
+                        continue
+                    if tok.kind == zenoh.SampleKind.PUT:
+                        alive.add(j)
+                        seen.add(j)
+                    else:
+                        alive.discard(j)
+                now = time.monotonic()
+                if got:
+                    last_data = now
+                elif seen and not alive and now - last_data > 1.0:
+                    break  # every agent that was here is gone, and nothing more is arriving
+                elif now - last_data > idle_timeout_s:
+                    break
+                else:
+                    time.sleep(0.002)
+                if progress is not None and now - last_report > 0.25:
+                    progress(asm.live())
+                    last_report = now
+        except Stopped:
+            stopped = True
+        while (sample := sub.try_recv()) is not None:
+            _take_telemetry(asm, sample, run_id, rt.run, steps)
+    finally:
+        session.close()
+    if progress is not None:
+        progress(asm.live())
+    asm.write(
+        out,
+        config=cfg.model_dump(mode="json"),
+        source={
+            "source": "run",
+            "mode": "full",
+            "trials": 1,
+            "steps": steps,
+            "seed": cfg.run.seed,
+            "clock": rt.clock,
+            "complete": asm.done(),
+            "interrupted": stopped,
+        },
+        all_stages=all_stages,
+    )
+    return asm, asm.done()
+
+
+def _take_telemetry(
+    asm: TraceAssembler, sample: zenoh.Sample, run_id: int, run: str, steps: int
+) -> None:
+    try:
+        agent = keys.agent_of(str(sample.key_expr), run)
+        msg = codec.decode(
+            sample.payload.to_bytes(),
+            kind=codec.Kind.TELEMETRY,
+            run=run_id,
+            sender=agent,
+            step=steps // 2,
+            window=steps // 2 + 1,
+            n=asm.params.stages,
+        )
+    except (CodecError, ConfigError):
+        asm.rejected += 1
+        return
+    asm.add(msg.agent, msg.step, msg.values)
+
+
+def router_main(net: Network, *, announce: bool = False) -> None:
+    """A Zenoh router in this process, until SIGTERM or SIGINT."""
+    session = zenoh.open(
+        make_config(
+            mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
+        )
+    )
+    try:
+        if announce:
+            _announce("READY")
+        _say(f"router listening on {', '.join(net.listen) or 'the default endpoints'}")
+        try:
+            while True:
+                time.sleep(3600)
+        except Stopped:
+            pass
+    finally:
+        session.close()
