@@ -308,9 +308,12 @@ def test_shim_over_zenoh_drops_what_core_drops_says(agents) -> None:
 def test_telemetry_and_measurements(agents) -> None:
     ts, _ = agents({0: []}, "telemetry", only=[0], measurements=True)
     t = ts[0]
+    with pytest.raises(TransportError, match="telemetry"):
+        t.wait_telemetry_ready(0.05)
     sub = t.session.declare_subscriber(keys.all_telemetry("telemetry"),
                                        zenoh.handlers.FifoChannel(16))
     try:
+        t.wait_telemetry_ready(10)
         t.publish_telemetry(3, np.array([1.0, np.nan]))
         sample = sub.recv()
         assert keys.agent_of(str(sample.key_expr), "telemetry") == 0

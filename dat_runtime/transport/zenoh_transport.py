@@ -288,6 +288,19 @@ class ZenohTransport:
                 )
             time.sleep(0.002)
 
+    def wait_telemetry_ready(self, timeout: float = 10.0) -> None:
+        """Block until someone (the monitor) subscribes to this agent's telemetry key.
+
+        Raises TransportError on timeout.
+        """
+        end = time.monotonic() + timeout
+        while not self._tel_pub.matching_status.matching:
+            if time.monotonic() >= end:
+                raise TransportError(
+                    f"agent {self._agent}: no telemetry subscriber (monitor) after {timeout} s"
+                )
+            time.sleep(0.002)
+
     # -- per step --------------------------------------------------------------------------------
 
     def publish(self, step: int, predicted: NDArray[np.float64]) -> None:
