@@ -22,6 +22,10 @@ for their step; messages for closed steps are counted as ``late``; payloads that
 (including a step more than ``window`` away) as ``invalid``.  ``collect(m, deadline=t)``
 (realtime) waits at most until ``time.monotonic() >= t``; whatever is missing then is lost.
 
+Back-pressure: samples wait in bounded FIFO channels (``capacity`` per neighbour) until the next
+``collect`` drains them, and publishers BLOCK.  A transport left open without collecting will,
+after ``capacity`` steps, stall its neighbours' publishers; close it when the agent stops.
+
 Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
 agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
 
