@@ -24,7 +24,9 @@ for their step; messages for closed steps are counted as ``late``; payloads that
 
 Back-pressure: samples wait in bounded FIFO channels (``capacity`` per neighbour) until the next
 ``collect`` drains them, and publishers BLOCK.  A transport left open without collecting will,
-after ``capacity`` steps, stall its neighbours' publishers; close it when the agent stops.
+after ``capacity`` steps plus what the socket buffers hold, stall its neighbours' publishers
+(checked: with capacity 4 and 800-byte payloads the sender blocked after ~4800 puts); close it
+when the agent stops.
 
 Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
 agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
