@@ -31,9 +31,11 @@ when the agent stops.
 Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
 agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
 
-Peer mode needs a direct link between neighbours (peers do not forward for each other): give
-each agent a ``listen`` endpoint and let it ``connect`` to its neighbours' endpoints, or connect
-every agent to a router (a Python session in router mode works; no zenohd needed).
+Peer mode needs a direct link between neighbours: peers do not forward for each other.  Zenoh's
+gossip (on by default) makes those links by itself once every peer knows one common peer
+(checked: 0 ← 1 ← 2 connected in a chain, 0 and 2 exchange; with gossip off they never see each
+other).  Otherwise give each agent a ``listen`` endpoint and let it ``connect`` to its
+neighbours', or connect every agent to a router (a Python session in router mode works).
 """
 
 from __future__ import annotations
