@@ -17,7 +17,10 @@ publisher has matching subscribers (a put right after a remote subscriber appear
 ``collect(m)`` (lockstep) drains the subscribers and waits, polling with a short back-off, until
 every live neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
 SIGKILL: ~ms; a hung process: after the session lease) or that stays silent for ``timeout``
-seconds is given up on for this step and counted as ``lost``.  Messages for later steps are kept
+seconds is given up on for this step and counted as ``lost``.  After a token disappears its
+sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
+removal can overtake the last messages the neighbour sent before closing (seen in about 1 of 30
+clean shutdowns here).  Messages for later steps are kept
 for their step; messages for closed steps are counted as ``late``; payloads that fail validation
 (including a step more than ``window`` away) as ``invalid``.  ``collect(m, deadline=t)``
 (realtime) waits at most until ``time.monotonic() >= t``; whatever is missing then is lost.
@@ -41,6 +44,7 @@ neighbours', or connect every agent to a router (a Python session in router mode
 from __future__ import annotations
 
 import json
+import math
 import socket
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -169,6 +173,7 @@ class ZenohTransport:
         window: int = 1024,
         capacity: int = 1024,
         poll: tuple[float, float] = (1e-5, 5e-4),
+        gone_grace: float = 0.1,
         measurements: bool = False,
         own_session: bool = False,
     ) -> None:
@@ -193,6 +198,8 @@ class ZenohTransport:
         self._counters = {j: LinkCounters() for j in nb}
         self._pending: dict[int, dict[int, NDArray[np.float64]]] = {j: {} for j in nb}
         self._alive: set[int] = set()
+        self._gone_since: dict[int, float] = {}  # neighbour -> when its token disappeared
+        self._grace = float(gone_grace)
         self._step = 0  # the step messages are validated against while draining
         self._closed = False
         self._meas_sub: Any = None
@@ -337,8 +344,8 @@ class ZenohTransport:
             # liveliness first, then the queues: a message sent just before its sender's exit
             # is still taken
             self._poll_liveliness()
-            waiting = [j for j in waiting if not self._drain(j) and j in self._alive]
             now = time.monotonic()
+            waiting = [j for j in waiting if not self._drain(j) and self._expected(j, now)]
             if not waiting or now >= end:
                 break
             pause = min(max(pause * 2.0, first), top, end - now)
@@ -415,6 +422,11 @@ class ZenohTransport:
                 pending[msg.step] = msg.values
         return self._step in pending
 
+    def _expected(self, j: int, now: float) -> bool:
+        """Whether j's message can still come: j is alive, or vanished less than the grace ago
+        (its token's disappearance can overtake its last messages)."""
+        return j in self._alive or now < self._gone_since.get(j, -math.inf) + self._grace
+
     def _poll_liveliness(self) -> bool:
         """Apply queued liveliness changes; True if any neighbour's state changed."""
         changed = False
@@ -428,8 +440,11 @@ class ZenohTransport:
             if sample.kind == zenoh.SampleKind.PUT:
                 changed |= j not in self._alive
                 self._alive.add(j)
+                self._gone_since.pop(j, None)
             else:
-                changed |= j in self._alive
+                if j in self._alive:
+                    changed = True
+                    self._gone_since[j] = time.monotonic()
                 self._alive.discard(j)
         return changed
 
