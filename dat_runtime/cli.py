@@ -299,7 +299,7 @@ def agent(
     """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh."""
     from dat_runtime.runtime.process import Stopped, agent_main, on_signals
 
-    on_signals()
+    on_signals(die_with_parent=announce)
     cfg = _load(config_path, sets, {})
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
     try:
@@ -344,7 +344,7 @@ def monitor(
     from dat_runtime import results
     from dat_runtime.runtime.process import monitor_main, on_signals
 
-    on_signals()
+    on_signals(die_with_parent=announce)
     cfg = _load(config_path, sets, {})
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
@@ -378,7 +378,7 @@ def router(
     """A Zenoh router in Python for runs across machines (agents use --zenoh-mode client)."""
     from dat_runtime.runtime.process import Network, on_signals, router_main
 
-    on_signals()
+    on_signals(die_with_parent=announce)
     router_main(
         Network(
             mode="router",
@@ -404,12 +404,22 @@ def run(
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--connect",
+            help="Further endpoint every process connects to (repeatable).",
+            show_default=False,
+        ),
+    ] = None,
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
     from dat_runtime import results
     from dat_runtime.runtime.launcher import launch
+    from dat_runtime.runtime.process import Stopped, on_signals
 
+    on_signals()
     cfg = _load(
         config_path,
         sets,
@@ -431,7 +441,15 @@ def run(
     params = config.resolve(cfg)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
-    res = launch(cfg, params, out, all_stages=all_stages)
+    try:
+        res = launch(cfg, params, out, all_stages=all_stages, connect=connect)
+    except Stopped as why:
+        err_console.print(
+            f"stopped ({why}); every agent and the monitor were shut down",
+            markup=False,
+            highlight=False,
+        )
+        sys.exit(130)
     summary = results.read_summary(out)
     from dat_runtime.results import Final
 

@@ -86,3 +86,231 @@ def test_realtime_run_completes_and_reports_drops(tmp_path: Path) -> None:
     assert all(v >= 0 for v in net["lost"])
     assert "lost" in res.stdout
     _no_children_left(out)
+
+
+def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> None:
+    """A separate program publishes z_i on the documented keys; the agents track their average."""
+    import threading
+    import time
+
+    import zenoh
+
+    from dat_runtime.core import theory
+    from dat_runtime.transport import codec, keys
+    from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback, make_config
+
+    refs = np.array([1.0, 2.0, 3.0, 4.0])
+    run, out = "external", tmp_path / "ext"
+    (port,) = free_tcp_ports(1)
+    stop = threading.Event()
+    sent = [0]
+    with zenoh.open(make_config(listen=[loopback(port)])) as session:
+        pubs = [session.declare_publisher(keys.measurement(run, i)) for i in range(4)]
+
+        def sensor_gateway() -> None:
+            rng, seq = np.random.default_rng(0), 0
+            while not stop.is_set():
+                for i, pub in enumerate(pubs):
+                    z = refs[i] + 0.1 * rng.normal()
+                    pub.put(codec.encode(codec.Kind.MEASUREMENT, codec.run_id(run), i, seq, 0, [z]))
+                seq += 1
+                sent[0] = seq
+                time.sleep(0.002)
+
+        feeder = threading.Thread(target=sensor_gateway)
+        feeder.start()
+        try:
+            res = cli(
+                "run",
+                "--steps",
+                "400",
+                "--clock",
+                "realtime",
+                "--period-ms",
+                "5",
+                "--set",
+                "runtime.sensor='external'",
+                "--set",
+                f"runtime.run='{run}'",
+                "--set",
+                "reference.psi=0.01",
+                "--set",
+                "reference.phi=0.0001",
+                "--connect",
+                loopback(port),
+                "--out",
+                str(out),
+            )
+        finally:
+            stop.set()
+            feeder.join()
+    assert res.returncode == 0, res.stderr
+    assert sent[0] > 100
+    got = _trace(out)
+    assert np.isnan(got["r"]).all()  # the true reference is unknown to the agents
+    r_hat = got["r_hat"].reshape(400, 4)
+    np.testing.assert_allclose(r_hat[-50:].mean(axis=0), refs, atol=0.1)
+    # the last stage sits where lem4 puts it for r* = the published references
+    params = paper(
+        "reference.psi=0.01",
+        "reference.phi=0.0001",
+        f"reference.initial={refs.tolist()}",
+        "reference.input={kind='zero'}",
+    )
+    x_star = theory.lemma4(params)[-1]
+    x_n = got["x"].reshape(400, 4)
+    np.testing.assert_allclose(x_n[-50:].mean(axis=0), x_star, atol=0.15)
+    _no_children_left(out)
+
+
+def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(tmp_path: Path) -> None:
+    import signal
+    import threading
+
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", "run", "--steps", "1000000", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err_lines: list[str] = []
+    progressing = threading.Event()
+
+    def read_stderr() -> None:
+        for line in proc.stderr:
+            err_lines.append(line)
+            if line.startswith("step "):  # the monitor's progress: steps are being recorded
+                progressing.set()
+
+    reader = threading.Thread(target=read_stderr)
+    reader.start()
+    try:
+        assert progressing.wait(90), "".join(err_lines)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 130, "".join(err_lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        reader.join(10)
+    assert any("stopped" in line for line in err_lines)
+    _no_children_left(out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["complete"] is False
+    assert summary["steps_recorded"] > 0
+    assert pq.read_table(out / "trace.parquet").num_rows == summary["steps_recorded"] * 4
+
+
+def _agents_running(out: Path) -> int:
+    found = subprocess.run(
+        ["pgrep", "-f", f"dat_runtime agent {out}"], capture_output=True, text=True
+    )
+    return len(found.stdout.split())
+
+
+def test_router_starts_announces_and_stops_on_sigterm() -> None:
+    import signal
+
+    from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+
+    (port,) = free_tcp_ports(1)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", "router", "--listen", loopback(port), "--announce"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "READY"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
+    """Agents and the monitor as Zenoh clients of a Python router: the trace equals the sim."""
+    import signal
+
+    from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+
+    (port,) = free_tcp_ports(1)
+    router = subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", "router", "--listen", loopback(port), "--announce"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    procs: list[subprocess.Popen[str]] = []
+    out = tmp_path / "routed"
+    try:
+        assert router.stdout.readline().strip() == "READY"
+        common = [
+            "--zenoh-mode",
+            "client",
+            "--connect",
+            loopback(port),
+            "--set",
+            "run.steps=120",
+            "--set",
+            "run.seed=4",
+        ]
+        mon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "dat_runtime",
+                "monitor",
+                *common,
+                "--out",
+                str(out),
+                "--announce",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        procs.append(mon)
+        assert mon.stdout.readline().strip() == "READY"
+        for i in range(4):
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "dat_runtime",
+                        "agent",
+                        "--id",
+                        str(i),
+                        *common,
+                        "--expect-monitor",
+                    ],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        for p in procs[1:]:
+            assert p.wait(timeout=120) == 0, p.stderr.read()
+        assert mon.wait(timeout=60) == 0, mon.stderr.read()
+    finally:
+        for p in [*procs, router]:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    got = _trace(out)
+    sim = simulate(paper(), trials=1, steps=120, seed=4)
+    np.testing.assert_allclose(got["x"].reshape(120, 4), sim.x[:, 0], atol=1e-9, rtol=0)
+
+
+def test_agent_and_monitor_reject_bad_input() -> None:
+    res = cli("agent", "--id", "9")
+    assert res.returncode == 2 and "error: --id 9: the graph has agents 0..3" in res.stderr
+    res = cli("agent", "--id", "0", "--set", "runtime.run='a/b'")
+    assert res.returncode == 2 and "run name 'a/b' contains forbidden characters" in res.stderr
+    res = cli("monitor", "--zenoh-mode", "router")
+    assert res.returncode == 2 and "--zenoh-mode 'router': expected peer or client" in res.stderr

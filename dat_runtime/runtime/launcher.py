@@ -28,7 +28,7 @@ from pathlib import Path
 
 from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
-from dat_runtime.errors import DatError, TransportError
+from dat_runtime.errors import TransportError
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
 __all__ = ["Launch", "launch"]
@@ -107,9 +107,13 @@ def launch(
     out: Path,
     *,
     all_stages: bool = False,
+    connect: list[str] | None = None,
     extra_env: dict[str, str] | None = None,
 ) -> Launch:
-    """Run the whole thing; returns when the monitor has written the results."""
+    """Run the whole thing; returns when the monitor has written the results.
+
+    ``connect``: further endpoints every process connects to (a router, a sensor gateway).
+    """
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
@@ -123,16 +127,9 @@ def launch(
     children: list[_Child] = []
     t0 = time.monotonic()
     try:
-        monitor_args = [
-            "monitor",
-            str(run_cfg),
-            "--listen",
-            monitor_ep,
-            "--out",
-            str(out),
-            "--announce",
-            "--overwrite",
-        ]
+        extra = [arg for ep in connect or () for arg in ("--connect", ep)]
+        monitor_args = ["monitor", str(run_cfg), "--listen", monitor_ep, "--out", str(out)]
+        monitor_args += ["--announce", "--overwrite", *extra]
         if all_stages:
             monitor_args.append("--all-stages")
         monitor = _spawn("monitor", monitor_args, env)
@@ -140,19 +137,10 @@ def launch(
         _wait_ready([monitor], ready_timeout)
         agents = []
         for i in range(n_agents):
-            connect = [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]
-            args = [
-                "agent",
-                str(run_cfg),
-                "--id",
-                str(i),
-                "--listen",
-                agent_ep[i],
-                "--announce",
-                "--wait-go",
-                "--expect-monitor",
-            ]
-            for ep in connect:
+            args = ["agent", str(run_cfg), "--id", str(i), "--listen", agent_ep[i]]
+            args += ["--announce", "--wait-go", "--expect-monitor", *extra]
+            # a direct peer link to the monitor and to every neighbour j < i
+            for ep in [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]:
                 args += ["--connect", ep]
             agents.append(_spawn(f"agent {i}", args, env))
         children.extend(agents)
@@ -172,7 +160,5 @@ def launch(
         if failed:
             raise TransportError(f"{', '.join(failed)} failed (exit status {codes[failed[0]]})")
         return Launch(out, n_agents - len(failed), codes, time.monotonic() - t0)
-    except (KeyboardInterrupt, DatError, subprocess.TimeoutExpired):
-        raise
     finally:
         _stop_all(children)

@@ -34,17 +34,24 @@ class TraceAssembler:
     def __init__(self, params: Params, steps: int) -> None:
         self.params = params
         self.steps = steps
-        n_agents, n = params.n_agents, params.stages
-        self.stages = np.full((steps, n_agents, n), np.nan)
-        self.r = np.full((steps, n_agents), np.nan)
-        self.r_hat = np.full((steps, n_agents), np.nan)
-        self.have = np.zeros((steps, n_agents), dtype=bool)
-        self.counters = np.zeros((n_agents, len(telemetry.COUNTERS)), dtype=np.int64)
+        # storage grows with the run (doubling), so a long run costs only what it has recorded
+        self._alloc(min(steps, 1024))
+        self.counters = np.zeros((params.n_agents, len(telemetry.COUNTERS)), dtype=np.int64)
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
         self.theory = theory.analyse(params)
-        self._ratio_n = self.theory.ratio**n
+        self._ratio_n = self.theory.ratio**params.stages
+
+    def _alloc(self, rows: int) -> None:
+        n_agents, n = self.params.n_agents, self.params.stages
+        old = getattr(self, "have", None)
+        stages, r = np.full((rows, n_agents, n), np.nan), np.full((rows, n_agents), np.nan)
+        r_hat, have = np.full((rows, n_agents), np.nan), np.zeros((rows, n_agents), dtype=bool)
+        if old is not None:
+            k = len(old)
+            stages[:k], r[:k], r_hat[:k], have[:k] = self.stages, self.r, self.r_hat, old
+        self.stages, self.r, self.r_hat, self.have = stages, r, r_hat, have
 
     def add(self, agent: int, step: int, values: NDArray[np.float64]) -> bool:
         """Store one telemetry vector; False (and counted) if it does not belong to this run."""
@@ -56,6 +63,8 @@ class TraceAssembler:
         except ValueError:
             self.rejected += 1
             return False
+        if step >= len(self.have):
+            self._alloc(min(self.steps, max(2 * len(self.have), step + 1)))
         if self.have[step, agent]:
             self.duplicates += 1
             return False
@@ -69,7 +78,7 @@ class TraceAssembler:
     def complete_upto(self) -> int:
         """The newest step k such that every step ≤ k has telemetry from every agent."""
         k = self._complete_upto
-        while k + 1 < self.steps and self.have[k + 1].all():
+        while k + 1 < len(self.have) and self.have[k + 1].all():
             k += 1
         self._complete_upto = k
         return k
@@ -90,34 +99,45 @@ class TraceAssembler:
         )
 
     def missing(self) -> int:
-        return int((~self.have).sum())
+        """(step, agent) records of the whole run not received (yet)."""
+        return self.steps * self.params.n_agents - int(self.have.sum())
 
     def write(
         self, out: Path, *, config: dict[str, Any], source: dict[str, Any], all_stages: bool = False
     ) -> results.Final:
-        """Write the results directory; steps an agent never reported stay NaN in the trace."""
-        k = self.steps - 1
+        """Write the results directory.
+
+        The trace holds every step up to the newest one any agent reported (an interrupted run
+        stops there); a (step, agent) that never reported stays NaN.  The final figures are those
+        of the newest step every agent reported.
+        """
+        reported = np.flatnonzero(self.have.any(axis=1))
+        upto = int(reported[-1]) + 1 if reported.size else 0
+        k = max(self.complete_upto(), 0)
         final = results.final_figures(
             self.params, self.theory, self.stages[k : k + 1, :, -1], self.r[k : k + 1], k
         )
         network = {c: self.counters[:, idx].tolist() for idx, c in enumerate(telemetry.COUNTERS)}
+        extra = {
+            "steps_recorded": upto,
+            "network": {
+                "per_agent": network,
+                "missing_telemetry": int((~self.have[:upto]).sum()),
+                "rejected_telemetry": self.rejected,
+                "duplicate_telemetry": self.duplicates,
+            },
+        }
+        st = self.stages[:upto]
         results.write(
             out,
             config=config,
             params=self.params,
             th=self.theory,
             final=final,
-            source={
-                **source,
-                "network": {
-                    "per_agent": network,
-                    "missing_telemetry": self.missing(),
-                    "rejected_telemetry": self.rejected,
-                },
-            },
-            x=self.stages[:, None, :, -1],
-            r=self.r[:, None, :],
-            r_hat=self.r_hat[:, None, :],
-            stages=self.stages[:, None] if all_stages else None,
+            source={**source, **extra},
+            x=st[:, None, :, -1],
+            r=self.r[:upto, None, :],
+            r_hat=self.r_hat[:upto, None, :],
+            stages=st[:, None] if all_stages else None,
         )
         return final

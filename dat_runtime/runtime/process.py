@@ -12,6 +12,7 @@ monitor still writes what it has.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import time
@@ -42,14 +43,26 @@ class Stopped(Exception):
     """SIGTERM or SIGINT arrived."""
 
 
-def on_signals() -> None:
-    """Turn SIGTERM and SIGINT into :class:`Stopped` in the main thread."""
+def on_signals(*, die_with_parent: bool = False) -> None:
+    """Turn SIGTERM, SIGINT and SIGHUP into :class:`Stopped` in the main thread.
+
+    ``die_with_parent``: ask Linux to send SIGTERM when the parent (a launcher) dies, even by
+    SIGKILL, so a launched process is never left behind.
+    """
 
     def handler(signum: int, frame: Any) -> None:
         raise Stopped(signal.Signals(signum).name)
 
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, handler)
+    if die_with_parent and sys.platform == "linux":
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() == 1:  # the parent is already gone
+            raise Stopped("parent exited")
 
 
 @dataclass(frozen=True)
@@ -184,6 +197,12 @@ def agent_main(
         )
     finally:
         transport.close()
+        if feed is not None:
+            ext = feed.sensor
+            _say(
+                f"agent {agent_id}: external measurements received {ext.received}, "
+                f"stale {ext.stale}, invalid {feed.invalid}"
+            )
 
 
 def monitor_main(
@@ -304,10 +323,10 @@ def router_main(net: Network, *, announce: bool = False) -> None:
         )
     )
     try:
-        if announce:
-            _announce("READY")
-        _say(f"router listening on {', '.join(net.listen) or 'the default endpoints'}")
         try:
+            if announce:
+                _announce("READY")
+            _say(f"router listening on {', '.join(net.listen) or 'the default endpoints'}")
             while True:
                 time.sleep(3600)
         except Stopped:

@@ -4,7 +4,8 @@
   reproducible and equals the simulator's trial 0.
 - :class:`ExternalSensor`: measurements published by any program on the agent's measurement key
   (``dat/<run>/agent/<i>/measurement``, codec kind MEASUREMENT, one value).  The agent uses the
-  newest measurement with step ≤ m; with none new, its Kalman filter only predicts (no update).
+  newest measurement that arrived since its last step; with none new, its Kalman filter only
+  predicts (no update).
 """
 
 from __future__ import annotations
@@ -37,31 +38,33 @@ class SimulatedSensor:
 
 
 class ExternalSensor:
-    """The newest externally published z_i with step ≤ m; the true reference is unknown (NaN)."""
+    """The newest externally published z_i; the true reference is unknown (NaN).
+
+    The step field of a measurement is the sensor's own sequence number: at each agent step the
+    newest measurement that arrived since the last step is used, and one whose number is not above
+    the last used (a duplicate or out of order) is counted as stale and ignored.
+    """
 
     def __init__(self) -> None:
-        self._pending: dict[int, float] = {}
+        self._newest: tuple[int, float] | None = None
         self._last_used = -1
         self.received = 0
         self.stale = 0
 
-    def offer(self, step: int, z: float) -> None:
+    def offer(self, seq: int, z: float) -> None:
         """Called by the transport when a measurement arrives."""
-        if step <= self._last_used:
+        if seq <= self._last_used or (self._newest is not None and seq <= self._newest[0]):
             self.stale += 1
             return
-        self._pending[step] = z
+        self._newest = (seq, z)
         self.received += 1
 
     def read(self, m: int) -> tuple[float | None, float]:
-        ready = [s for s in self._pending if s <= m]
-        if not ready:
+        if self._newest is None:
             return None, math.nan
-        newest = max(ready)
-        z = self._pending[newest]
-        for s in ready:
-            del self._pending[s]
-        self._last_used = newest
+        seq, z = self._newest
+        self._newest = None
+        self._last_used = seq
         return z, math.nan
 
     def advance(self, m: int) -> None:
