@@ -240,6 +240,18 @@ ZenohModeOpt = Annotated[
 AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
 
 
+def _rss_mb() -> float:
+    """Resident memory of this process (Linux), in MB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
 def _network(connect, listen, zenoh_config, zenoh_mode):
     from dat_runtime.runtime.process import Network
 
@@ -316,8 +328,9 @@ def agent(
         sys.exit(143)
     c = res.counters
     err_console.print(
-        f"agent {agent_id}: {res.steps_done} steps; received {c.received}, injected drops "
-        f"{c.injected_drops}, lost {c.lost}, late {c.late}, invalid {c.invalid}",
+        f"agent {agent_id}: {res.steps_done} steps at {res.steps_per_s:.0f} steps/s, "
+        f"RSS {_rss_mb():.1f} MB; received {c.received}, injected drops {c.injected_drops}, "
+        f"lost {c.lost}, late {c.late}, invalid {c.invalid}",
         markup=False,
         highlight=False,
     )

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 from dat_runtime.core.agent import AgentCore
@@ -30,6 +31,7 @@ class AgentResult:
     steps_done: int
     counters: LinkCounters
     overruns: int
+    steps_per_s: float  # steady rate: from the end of the warm-up (a tenth, at most 100 steps)
 
 
 def run_agent(
@@ -42,7 +44,11 @@ def run_agent(
 ) -> AgentResult:
     """Run ``steps`` steps (or until ``stop`` is set); returns what was done."""
     done = 0
+    warmup = min(100, steps // 10)
+    t_warm = time.perf_counter()
     for m in clock.steps(steps):
+        if m == warmup:
+            t_warm = time.perf_counter()
         if stop is not None and stop.is_set():
             break
         z, r = sensor.read(m)
@@ -54,4 +60,6 @@ def run_agent(
         sensor.advance(m)
         transport.publish_telemetry(m, report)
         done = m + 1
-    return AgentResult(done, total(transport.counters()), clock.overruns)
+    elapsed = time.perf_counter() - t_warm
+    rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
+    return AgentResult(done, total(transport.counters()), clock.overruns, rate)

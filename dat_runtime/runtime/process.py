@@ -111,36 +111,15 @@ def _clock(rt: cfg_mod.RuntimeConfig, epoch: float | None) -> Clock:
     return Realtime(rt.period_ms / 1000.0, epoch, rt.collect_fraction)
 
 
-class _MeasurementFeed:
-    """External sensor: drains the measurement subscriber into an :class:`ExternalSensor`."""
+class _ExternalFeed:
+    """The transport's measurement subscriber feeding an :class:`ExternalSensor`."""
 
-    def __init__(self, session: zenoh.Session, run: str, agent: int) -> None:
+    def __init__(self, transport: ZenohTransport) -> None:
         self.sensor = ExternalSensor()
-        self.invalid = 0
-        self._run_id = codec.run_id(run)
-        self._agent = agent
-        self._sub = session.declare_subscriber(
-            keys.measurement(run, agent), zenoh.handlers.FifoChannel(1024)
-        )
-
-    def _drain(self) -> None:
-        while (sample := self._sub.try_recv()) is not None:
-            try:
-                msg = codec.decode(
-                    sample.payload.to_bytes(),
-                    kind=codec.Kind.MEASUREMENT,
-                    run=self._run_id,
-                    sender=self._agent,
-                    step=2**62,
-                    window=2**62,
-                )
-            except CodecError:
-                self.invalid += 1
-                continue
-            self.sensor.offer(msg.step, float(msg.values[0]))
+        self._transport = transport
 
     def read(self, m: int) -> tuple[float | None, float]:
-        self._drain()
+        self._transport.drain_measurements(self.sensor.offer)
         return self.sensor.read(m)
 
     def advance(self, m: int) -> None:
@@ -164,6 +143,7 @@ def agent_main(
     rt = cfg.runtime
     keys.validate_run(rt.run)
     neighbours = params.neighbours(agent_id)
+    external = rt.sensor == "external"
     transport = ZenohTransport.open(
         net.zenoh_config(rt.lease_ms),
         run=rt.run,
@@ -171,11 +151,10 @@ def agent_main(
         neighbours=[j for j, _ in neighbours],
         n=params.stages,
         timeout=rt.timeout_s,
+        measurements=external,
     )
+    feed = _ExternalFeed(transport) if external else None
     try:
-        feed = None
-        if rt.sensor == "external":
-            feed = _MeasurementFeed(transport.session, rt.run, agent_id)
         transport.wait_ready(rt.ready_timeout_s)
         if expect_monitor:
             transport.wait_telemetry_ready(rt.ready_timeout_s)
@@ -201,7 +180,7 @@ def agent_main(
             ext = feed.sensor
             _say(
                 f"agent {agent_id}: external measurements received {ext.received}, "
-                f"stale {ext.stale}, invalid {feed.invalid}"
+                f"stale {ext.stale}, invalid {transport.measurement_invalid}"
             )
 
 

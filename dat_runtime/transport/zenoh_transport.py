@@ -372,9 +372,9 @@ class ZenohTransport:
         """Pass every queued external measurement z_i(step) to ``sink(step, z)``; return how many.
 
         Needs ``measurements=True``.  A sensor publishes on ``keys.measurement(run, i)`` a
-        MEASUREMENT payload with agent id i, one value, and the step it belongs to; it must be
-        within ``window`` steps of the step being collected.  Invalid ones are counted in
-        ``measurement_invalid`` and skipped.
+        MEASUREMENT payload with agent id i and one value; its step field is the sensor's own
+        sequence number (a sensor does not know the agents' step), so it is not checked against
+        the step being collected.  Invalid ones are counted in ``measurement_invalid`` and skipped.
         """
         if self._meas_sub is None:
             raise TransportError("this transport was built without measurements=True")
@@ -386,8 +386,8 @@ class ZenohTransport:
                     kind=codec.Kind.MEASUREMENT,
                     run=self._run_id,
                     sender=self._agent,
-                    step=self._step,
-                    window=self._window,
+                    step=2**63,  # any sequence number in [0, 2^64)
+                    window=2**63,
                 )
             except CodecError:
                 self.measurement_invalid += 1

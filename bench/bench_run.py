@@ -1,0 +1,82 @@
+"""Step rate of ``dat-runtime run`` (lockstep, one host) against the bare exchange, same run.
+
+    python bench/bench_run.py           # N = 4 with n = 10 and n = 100, N = 16 with n = 10
+    python bench/bench_run.py --quick   # fewer steps
+
+For each case the bare lockstep exchange (bench/bench_exchange.py: the same number of processes
+on the same path graph, the same payload size, no algorithm) is measured first, then a real
+``dat-runtime run`` of the paper's algorithm on a path graph of N agents.  Each agent reports its
+steady step rate (after a warm-up) and its resident memory when it ends; the run's rate is the
+slowest agent's, as in the bare exchange.  Printed: both rates, their ratio (target ≥ 0.6) and the
+memory per agent process (target ≤ 60 MB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.bench_exchange import bare_exchange  # noqa: E402
+
+_AGENT = re.compile(r"agent (\d+): (\d+) steps at ([\d.]+) steps/s, RSS ([\d.]+) MB")
+
+
+def run_rate(n_agents: int, stages: int, steps: int) -> tuple[float, list[float]]:
+    """(slowest agent's steps/s, RSS MB of every agent) of one ``dat-runtime run``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [
+            sys.executable,
+            "-m",
+            "dat_runtime",
+            "run",
+            "--steps",
+            str(steps),
+            "--stages",
+            str(stages),
+            "--out",
+            str(Path(tmp) / "r"),
+            "--set",
+            f"graph={{kind='path', agents={n_agents}}}",
+            "--set",
+            "reference.input={kind='zero'}",
+            "--set",
+            "reference.initial=1.0",
+        ]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        if res.returncode != 0:
+            raise RuntimeError(res.stderr)
+    rows = [m.groups() for m in _AGENT.finditer(res.stderr)]
+    if len(rows) != n_agents:
+        raise RuntimeError(f"expected {n_agents} agent reports:\n{res.stderr}")
+    return min(float(r[2]) for r in rows), [float(r[3]) for r in rows]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    cases = [(4, 10, 3000), (4, 100, 3000), (16, 10, 1000)]
+    print(f"{'case':<14}{'bare steps/s':>14}{'run steps/s':>14}{'ratio':>8}{'RSS/agent MB':>15}")
+    for n_agents, stages, steps in cases:
+        if args.quick:
+            steps //= 5
+        bare = bare_exchange(k=n_agents, n=stages, steps=steps)
+        rate, rss = run_rate(n_agents, stages, steps)
+        print(
+            f"N={n_agents:<3d} n={stages:<5d}{bare.steps_per_s:>14.0f}{rate:>14.0f}"
+            f"{rate / bare.steps_per_s:>8.2f}{statistics.mean(rss):>9.1f} (max {max(rss):.1f})",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
