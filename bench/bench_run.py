@@ -6,9 +6,10 @@
 For each case the bare lockstep exchange (bench/bench_exchange.py: the same number of processes
 on the same path graph, the same payload size, no algorithm) is measured first, then a real
 ``dat-runtime run`` of the paper's algorithm on a path graph of N agents.  Each agent reports its
-steady step rate (after a warm-up) and its resident memory when it ends; the run's rate is the
-slowest agent's, as in the bare exchange.  Printed: both rates, their ratio (target ≥ 0.6) and the
-memory per agent process (target ≤ 60 MB).
+steady step rate (after a warm-up) and its memory when it ends; the run's rate is the slowest
+agent's, as in the bare exchange.  Printed for the two Kalman filters an agent can run (filterpy,
+which loads SciPy, and the numpy one): the rate, its ratio to the bare exchange (target ≥ 0.6)
+and the memory per agent process (target ≤ 60 MB resident).
 """
 
 from __future__ import annotations
@@ -27,11 +28,13 @@ if str(ROOT) not in sys.path:
 
 from bench.bench_exchange import bare_exchange  # noqa: E402
 
-_AGENT = re.compile(r"agent (\d+): (\d+) steps at ([\d.]+) steps/s, RSS ([\d.]+) MB")
+_AGENT = re.compile(
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s, RSS ([\d.]+) MB, USS ([\d.]+) MB"
+)
 
 
-def run_rate(n_agents: int, stages: int, steps: int) -> tuple[float, list[float]]:
-    """(slowest agent's steps/s, RSS MB of every agent) of one ``dat-runtime run``."""
+def run_rate(n_agents: int, stages: int, steps: int, kalman: str) -> tuple[float, float, float]:
+    """(slowest agent's steps/s, mean RSS MB, mean USS MB per agent) of one ``dat-runtime run``."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [
             sys.executable,
@@ -50,6 +53,8 @@ def run_rate(n_agents: int, stages: int, steps: int) -> tuple[float, list[float]
             "reference.input={kind='zero'}",
             "--set",
             "reference.initial=1.0",
+            "--set",
+            f"runtime.kalman='{kalman}'",
         ]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
         if res.returncode != 0:
@@ -57,7 +62,11 @@ def run_rate(n_agents: int, stages: int, steps: int) -> tuple[float, list[float]
     rows = [m.groups() for m in _AGENT.finditer(res.stderr)]
     if len(rows) != n_agents:
         raise RuntimeError(f"expected {n_agents} agent reports:\n{res.stderr}")
-    return min(float(r[2]) for r in rows), [float(r[3]) for r in rows]
+    return (
+        min(float(r[2]) for r in rows),
+        statistics.mean(float(r[3]) for r in rows),
+        statistics.mean(float(r[4]) for r in rows),
+    )
 
 
 def main() -> None:
@@ -65,15 +74,19 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     cases = [(4, 10, 3000), (4, 100, 3000), (16, 10, 1000)]
-    print(f"{'case':<14}{'bare steps/s':>14}{'run steps/s':>14}{'ratio':>8}{'RSS/agent MB':>15}")
+    print("steps/s of the slowest agent; memory per agent process (RSS, and USS = not shared)")
+    print(f"{'case':<13}{'bare':>7} | {'run, filterpy KF':>30} | {'run, numpy KF':>30}")
     for n_agents, stages, steps in cases:
         if args.quick:
             steps //= 5
         bare = bare_exchange(k=n_agents, n=stages, steps=steps)
-        rate, rss = run_rate(n_agents, stages, steps)
+        cells = []
+        for kalman in ("filterpy", "numpy"):
+            rate, rss, uss = run_rate(n_agents, stages, steps, kalman)
+            cells.append(f"{rate:6.0f} ({rate / bare.steps_per_s:4.2f}×) {rss:5.1f}/{uss:4.1f} MB")
         print(
-            f"N={n_agents:<3d} n={stages:<5d}{bare.steps_per_s:>14.0f}{rate:>14.0f}"
-            f"{rate / bare.steps_per_s:>8.2f}{statistics.mean(rss):>9.1f} (max {max(rss):.1f})",
+            f"N={n_agents:<3d} n={stages:<4d}{bare.steps_per_s:>7.0f} | {cells[0]:>30} | "
+            f"{cells[1]:>30}",
             flush=True,
         )
 

@@ -233,6 +233,11 @@ class RuntimeConfig(_Model):
     burst: BurstConfig | None = None
     lease_ms: int = Field(1000, ge=100)
     """Zenoh session lease: a hung process counts as gone after this."""
+    telemetry_every: int = Field(10, ge=1)
+    """Steps per telemetry message to the monitor."""
+    kalman: Literal["filterpy", "numpy"] = "filterpy"
+    """The agent's Kalman filter: filterpy's KalmanFilter, or the same eq4-4 in numpy (an agent
+    process without SciPy, about half the memory)."""
 
 
 class SimulateConfig(_Model):

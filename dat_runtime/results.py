@@ -18,8 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from dat_runtime.core import theory
@@ -167,6 +165,9 @@ def write_trace(
     r_hat: NDArray[np.float64],
     stages: NDArray[np.float64] | None = None,
 ) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     steps, trials, n_agents = x.shape
     idx = np.indices((trials, steps, n_agents), dtype=np.int32).reshape(3, -1)
 
@@ -191,5 +192,8 @@ def read_summary(out: Path) -> dict[str, Any]:
     return json.loads((Path(out) / "summary.json").read_text())
 
 
-def read_trace(out: Path) -> pa.Table:
+def read_trace(out: Path) -> Any:
+    """trace.parquet as a pyarrow Table."""
+    import pyarrow.parquet as pq
+
     return pq.read_table(Path(out) / "trace.parquet")

@@ -65,3 +65,17 @@ def test_normal_pairs_are_standard_and_independent() -> None:
     assert abs(np.corrcoef(a, b)[0, 1]) < 5 / np.sqrt(a.size)
     c, _ = rng.normal_pair(keys, 4)
     assert abs(np.corrcoef(a, c)[0, 1]) < 5 / np.sqrt(a.size)
+
+
+@given(seed=st.integers(0, 2**63), agent=st.integers(0, 10**6), step=st.integers(0, 2**40))
+def test_scalar_draws_equal_the_vectorised_ones(seed: int, agent: int, step: int) -> None:
+    key = rng.stream_key(seed, 0, rng.Channel.NOISE, np.array([agent, agent + 1]))
+    assert rng.bits_int(int(key[0]), step) == int(rng.bits(key, step)[0])
+    a, b = rng.normal_pair(key, step)
+    x, y = rng.normal_pair_int(int(key[0]), step)
+    assert x == pytest.approx(a[0], rel=1e-15, abs=1e-15)
+    assert y == pytest.approx(b[0], rel=1e-15, abs=1e-15)
+    thresh = [int(t) for t in drops.threshold(np.array([0.0, 0.3, 0.5, 0.99]))]
+    keys = [int(k) for k in key] * 2
+    expected = drops.delivered_at(np.array(keys, dtype=np.uint64), np.array(thresh), step)
+    assert drops.delivered_ints(keys, thresh, step) == expected.tolist()

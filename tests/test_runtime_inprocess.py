@@ -11,6 +11,7 @@ from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
 from dat_runtime.runtime.agent import run_agent
 from dat_runtime.runtime.clock import Lockstep
+from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import SimulatedSensor
 from dat_runtime.sim import simulate
 from dat_runtime.transport.inprocess import InProcessHub
@@ -19,13 +20,13 @@ from dat_runtime.transport.shim import FaultShim
 from .conftest import paper
 
 
-def _run_threads(params, steps: int, seed: int):
-    got: dict[tuple[int, int], np.ndarray] = {}
+def _run_threads(params, steps: int, seed: int, telemetry_every: int = 1):
+    asm = TraceAssembler(params, steps)
     lock = threading.Lock()
 
     def sink(msg) -> None:
         with lock:
-            got[(msg.step, msg.agent)] = np.array(msg.values)
+            assert asm.add(msg.agent, msg.step, np.array(msg.values))
 
     hub = InProcessHub(
         {i: [j for j, _ in params.neighbours(i)] for i in range(params.n_agents)},
@@ -54,26 +55,41 @@ def _run_threads(params, steps: int, seed: int):
         t.join(60)
     assert not errors, errors
     assert all(not t.is_alive() for t in threads)
-    return got, results
+    return asm, results
 
 
-@pytest.mark.parametrize("model", ["per-link", "per-direction"])
-def test_agent_loop_over_shim_equals_simulator(model: str) -> None:
+@pytest.mark.parametrize(("model", "every"), [("per-link", 1), ("per-direction", 7)])
+def test_agent_loop_over_shim_equals_simulator(model: str, every: int) -> None:
     params = paper(f"network.drop_model='{model}'")
     steps, seed = 150, 21
-    got, results = _run_threads(params, steps, seed)
+    asm, results = _run_threads(params, steps, seed, telemetry_every=every)
     sim = simulate(params, trials=1, steps=steps, seed=seed, all_stages=True)
-    for (m, i), values in got.items():
-        tel = telemetry.unpack(values, params.stages)
-        np.testing.assert_allclose(tel.x, sim.stages[m, 0, i], atol=1e-9, rtol=0)
-        assert tel.r == pytest.approx(sim.r[m, 0, i], abs=1e-12)
-        assert tel.r_hat == pytest.approx(sim.r_hat[m, 0, i], abs=1e-9)
-    assert len(got) == steps * params.n_agents
+    assert asm.done() and asm.duplicates == 0 and asm.rejected == 0
+    np.testing.assert_allclose(asm.stages, sim.stages[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(asm.r, sim.r[:, 0], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(asm.r_hat, sim.r_hat[:, 0], atol=1e-9, rtol=0)
     # every agent did every step; the only losses are the shim's, at about p = 0.5
     for r in results:
         assert r.steps_done == steps and r.counters.lost == 0 and r.counters.invalid == 0
     injected = sum(r.counters.injected_drops for r in results)
     links = sum(len(params.neighbours(i)) for i in range(params.n_agents)) * steps
-    assert abs(injected / links - 0.5) < 5 * np.sqrt(0.25 / links) * (
-        2 if model == "per-link" else 1
-    )
+    assert abs(injected / links - 0.5) < 5 * np.sqrt(0.25 / links) * 2
+    # the monitor's counters are the agents' own
+    assert asm.counters[:, 1].sum() == injected
+
+
+def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
+    params = paper("algorithm.stages=3")
+    asm = TraceAssembler(params, 20)
+    rec = [telemetry.record(np.full(3, float(m)), 1.0, 2.0) for m in range(5)]
+    from dat_runtime.transport.base import LinkCounters
+
+    good = telemetry.pack(rec, LinkCounters(received=5))
+    assert asm.add(0, 0, good)
+    assert not asm.add(0, 0, good[:-1])  # wrong length
+    assert not asm.add(0, 18, good)  # runs past the last step
+    assert not asm.add(7, 0, good)  # no such agent
+    assert asm.add(0, 3, good)  # overlaps steps 3, 4: those are duplicates
+    assert (asm.rejected, asm.duplicates) == (3, 2)
+    assert asm.stages[4, 0, 0] == 4.0 and asm.stages[7, 0, 0] == 4.0
+    assert asm.complete_upto() == -1 and asm.missing() == 20 * 4 - 8

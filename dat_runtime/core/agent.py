@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from dat_runtime.core.algorithm import decide, predict_reference, predict_state
 from dat_runtime.core.delay import DelayLine
-from dat_runtime.core.kalman import ScalarKalman
+from dat_runtime.core.kalman import NumpyScalarKalman, ScalarKalman
 from dat_runtime.core.params import Mode, Params
 
 __all__ = ["AgentCore"]
@@ -26,7 +26,10 @@ __all__ = ["AgentCore"]
 class AgentCore:
     """The state of agent ``i`` and its two per-step operations."""
 
-    def __init__(self, params: Params, agent_id: int, mode: Mode = Mode.FULL) -> None:
+    def __init__(
+        self, params: Params, agent_id: int, mode: Mode = Mode.FULL, kalman: str = "filterpy"
+    ) -> None:
+        """``kalman``: ``filterpy`` (default) or ``numpy`` (the same eq4-4 without SciPy)."""
         i = agent_id
         self.id = i
         self.mode = mode
@@ -36,7 +39,8 @@ class AgentCore:
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
         self.x_hat1 = params.x_hat0[i].astype(np.float64).copy()  # x̂_i(m|m−1)
         self.r_pred1 = float(params.r_pred0[i])  # r̂_i(m|m−1)
-        self.kf = ScalarKalman(
+        kf_class = {"filterpy": ScalarKalman, "numpy": NumpyScalarKalman}[kalman]
+        self.kf = kf_class(
             float(params.r_hat0[i]),
             float(params.p0[i]),
             self._h,

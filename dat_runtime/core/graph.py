@@ -7,10 +7,13 @@ Laplacian of the random graph G̃ is L̄ = Σ_e (1 − p_e) (e_i − e_j)(e_i �
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import connected_components
+
+if TYPE_CHECKING:  # scipy is imported where it is used: an agent process never needs it
+    import scipy.sparse as sp
 
 __all__ = [
     "algebraic_connectivity",
@@ -92,16 +95,31 @@ def geometric(n: int, radius: float, seed: int) -> Edges:
 
 
 def _adjacency(edges: Edges, n_agents: int, weights: NDArray[np.float64]) -> sp.csr_matrix:
+    import scipy.sparse as sp
+
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
     cols = np.concatenate([edges[:, 1], edges[:, 0]])
     return sp.csr_matrix((np.concatenate([weights, weights]), (rows, cols)), shape=(n_agents,) * 2)
 
 
 def is_connected(edges: Edges, n_agents: int) -> bool:
+    """Union–find over the edge list (numpy only, vectorised label propagation)."""
     if n_agents == 1:
         return True
-    adj = _adjacency(edges, n_agents, np.ones(len(edges)))
-    return connected_components(adj, directed=False)[0] == 1
+    label = np.arange(n_agents)
+    i, j = edges[:, 0], edges[:, 1]
+    while True:
+        # every node takes the smallest label among itself and its neighbours, then labels are
+        # compressed along their chains; stop when no edge joins two labels
+        low = np.minimum(label[i], label[j])
+        new = label.copy()
+        np.minimum.at(new, i, low)
+        np.minimum.at(new, j, low)
+        new = new[new]
+        if np.array_equal(new, label):
+            break
+        label = new
+    return bool(np.all(label == label[0]))
 
 
 def expected_degrees(edges: Edges, n_agents: int, drop_prob: NDArray[np.float64]) -> NDArray:
@@ -114,6 +132,8 @@ def expected_laplacian(
     edges: Edges, n_agents: int, drop_prob: NDArray[np.float64]
 ) -> sp.csr_matrix:
     """L̄ = E[L̃] (sparse): off-diagonal −(1 − p_ij) a_ij, diagonal d̄_i."""
+    import scipy.sparse as sp
+
     w = 1.0 - np.asarray(drop_prob, dtype=np.float64)
     adj = _adjacency(edges, n_agents, w)
     return (sp.diags(expected_degrees(edges, n_agents, drop_prob)) - adj).tocsr()

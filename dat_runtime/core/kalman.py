@@ -14,10 +14,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-__all__ = ["ScalarKalman", "kalman_step", "steady_state"]
+__all__ = ["ScalarKalman", "NumpyScalarKalman", "kalman_step", "steady_state"]
 
 
 def kalman_step(
@@ -57,6 +56,8 @@ class ScalarKalman:
     """eq4-4 for one agent on filterpy: state r̂, input v (B = 1), measurement z = h r + ϑ."""
 
     def __init__(self, r_hat0: float, p0: float, h: float, phi: float, psi: float) -> None:
+        from filterpy.kalman import KalmanFilter  # imported here: it loads all of SciPy
+
         kf = KalmanFilter(dim_x=1, dim_z=1, dim_u=1)
         kf.x = np.array([[r_hat0]])
         kf.P = np.array([[p0]])
@@ -90,3 +91,34 @@ class ScalarKalman:
         self._kf.predict(u=np.array([[v_prev]]))
         self._kf.update(None if z is None else np.array([[z]]))
         return self.r_hat
+
+
+class NumpyScalarKalman:
+    """:class:`ScalarKalman`'s interface on :func:`kalman_step` (numpy only, no SciPy).
+
+    For lean agent processes (``runtime.kalman = "numpy"``); tests hold it equal to filterpy.
+    """
+
+    def __init__(self, r_hat0: float, p0: float, h: float, phi: float, psi: float) -> None:
+        self._r, self._p, self._k = float(r_hat0), float(p0), 0.0
+        self._h, self._phi, self._psi = float(h), float(phi), float(psi)
+
+    @property
+    def r_hat(self) -> float:
+        return self._r
+
+    @property
+    def p(self) -> float:
+        return self._p
+
+    @property
+    def gain(self) -> float:
+        return self._k
+
+    def step(self, v_prev: float, z: float | None) -> float:
+        if z is None:  # no measurement: the prior (eq4-4:a–b only)
+            self._r, self._p = self._r + v_prev, self._p + self._phi
+            return self._r
+        r, p, k = kalman_step(self._r, self._p, v_prev, z, self._phi, self._psi, self._h)
+        self._r, self._p, self._k = float(r), float(p), float(k)
+        return self._r

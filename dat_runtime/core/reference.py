@@ -99,10 +99,15 @@ class ReferenceModel:
         self._sd_w = np.sqrt(phi)
         self._sd_v = np.sqrt(psi)
         self._key = rng.stream_key(seed, trial, rng.Channel.NOISE, agent)
+        self._one = int(self._key[0]) if self._key.size == 1 else None  # one agent: scalar draws
 
     def noise(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(ϑ(k), w(k)), ϑ(k) ~ N(0, ψ) and w(k) ~ N(0, φ) independent: a pure function of k."""
-        n_v, n_w = rng.normal_pair(self._key, k)
+        if self._one is not None:
+            a, b = rng.normal_pair_int(self._one, k)
+            n_v, n_w = np.array([a]), np.array([b])
+        else:
+            n_v, n_w = rng.normal_pair(self._key, k)
         n_v *= self._sd_v
         n_w *= self._sd_w
         return n_v, n_w

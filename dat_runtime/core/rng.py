@@ -14,6 +14,7 @@ is the intent).
 from __future__ import annotations
 
 import enum
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,6 +24,8 @@ __all__ = [
     "bits",
     "bits53",
     "normal_pair",
+    "bits_int",
+    "normal_pair_int",
     "stream_key",
     "uniform",
 ]
@@ -107,3 +110,27 @@ def normal_pair(
     angle *= 2.0 * np.pi * _TWO_M53
     rho = np.sqrt(-2.0 * np.log(u1))
     return rho * np.cos(angle), rho * np.sin(angle)
+
+
+# -- one draw at a time, in Python integers -----------------------------------------------------
+# An agent process draws a handful of values per step; numpy's per-call overhead would dominate.
+# These are the same functions, bit for bit (integer arithmetic), and tests hold them equal.
+
+_MASK = (1 << 64) - 1
+_G, _C1, _C2 = int(_GAMMA), int(_M1), int(_M2)
+
+
+def bits_int(key: int, step: int) -> int:
+    """:func:`bits` for one key and step, in Python integers."""
+    z = (key + step * _G) & _MASK
+    z = ((z ^ (z >> 30)) * _C1) & _MASK
+    z = ((z ^ (z >> 27)) * _C2) & _MASK
+    return z ^ (z >> 31)
+
+
+def normal_pair_int(key: int, step: int) -> tuple[float, float]:
+    """:func:`normal_pair` for one key and step (libm's log/cos/sin: equal to numpy's to an ulp)."""
+    u1 = (float(bits_int(key, 2 * step) >> 11) + 0.5) * _TWO_M53
+    angle = float(bits_int(key, 2 * step + 1) >> 11) * (2.0 * math.pi * _TWO_M53)
+    rho = math.sqrt(-2.0 * math.log(u1))
+    return rho * math.cos(angle), rho * math.sin(angle)

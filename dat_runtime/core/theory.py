@@ -8,9 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.linalg import eigsh, splu
 
 from dat_runtime.core import graph
 from dat_runtime.core.params import Params
@@ -31,6 +29,8 @@ class Theory:
 
 
 def analyse(params: Params) -> Theory:
+    from scipy.sparse.linalg import eigsh
+
     lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
     d_max = float(graph.expected_degrees(params.edges, params.n_agents, params.drop_prob).max())
     lam2 = graph.algebraic_connectivity(lap)
@@ -78,6 +78,9 @@ def admissibility_violations(params: Params) -> list[str]:
 
 def lemma4(params: Params, stages: int | None = None) -> NDArray[np.float64]:
     """lem4: x^{p,*} = (αI + εL̄)^{−p} α^p r* for p = 1..n; returns shape (n, N)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
     n = params.stages if stages is None else stages
     lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
     solve = splu((params.alpha * sp.identity(params.n_agents) + params.eps * lap).tocsc()).solve

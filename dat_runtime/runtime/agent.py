@@ -8,7 +8,7 @@
         transport.publish(m, outgoing)
         inbox = transport.collect(m, clock.deadline(m))  # delivered, dropped or lost, per neighbour
         core.decide_and_apply(m, inbox)                  # eq4-1, eq4-5
-        transport.publish_telemetry(m, ...)              # x(m), r(m), r̂(m), counters
+        ... every K steps: transport.publish_telemetry(first step, records + counters)
 """
 
 from __future__ import annotations
@@ -41,25 +41,40 @@ def run_agent(
     sensor: SimulatedSensor | ExternalSensor,
     steps: int,
     stop: threading.Event | None = None,
+    telemetry_every: int = 1,
 ) -> AgentResult:
-    """Run ``steps`` steps (or until ``stop`` is set); returns what was done."""
+    """Run ``steps`` steps (or until ``stop`` is set); returns what was done.
+
+    Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
+    loop ends for any reason, so the monitor gets every step that was done.
+    """
     done = 0
     warmup = min(100, steps // 10)
     t_warm = time.perf_counter()
-    for m in clock.steps(steps):
-        if m == warmup:
-            t_warm = time.perf_counter()
-        if stop is not None and stop.is_set():
-            break
-        z, r = sensor.read(m)
-        outgoing = core.predict(m, z)
-        transport.publish(m, outgoing)
-        inbox = transport.collect(m, clock.deadline(m))
-        report = telemetry.pack(core.x, r, core.r_est, total(transport.counters()))
-        core.decide_and_apply(m, inbox)
-        sensor.advance(m)
-        transport.publish_telemetry(m, report)
-        done = m + 1
+    batch: list = []
+    first = 0
+    try:
+        for m in clock.steps(steps):
+            if stop is not None and stop.is_set():
+                break
+            if m == warmup:
+                t_warm = time.perf_counter()
+            z, r = sensor.read(m)
+            outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
+            transport.publish(m, outgoing)
+            inbox = transport.collect(m, clock.deadline(m))
+            batch.append(telemetry.record(core.x, r, core.r_est))  # x(m) before u(m) is applied
+            core.decide_and_apply(m, inbox)  # eq4-1, eq4-5
+            sensor.advance(m)
+            done = m + 1
+            if len(batch) == telemetry_every:
+                transport.publish_telemetry(
+                    first, telemetry.pack(batch, total(transport.counters()))
+                )
+                batch, first = [], done
+    finally:
+        if batch:
+            transport.publish_telemetry(first, telemetry.pack(batch, total(transport.counters())))
     elapsed = time.perf_counter() - t_warm
     rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
     return AgentResult(done, total(transport.counters()), clock.overruns, rate)

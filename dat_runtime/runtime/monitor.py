@@ -54,25 +54,30 @@ class TraceAssembler:
         self.stages, self.r, self.r_hat, self.have = stages, r, r_hat, have
 
     def add(self, agent: int, step: int, values: NDArray[np.float64]) -> bool:
-        """Store one telemetry vector; False (and counted) if it does not belong to this run."""
-        if not (0 <= agent < self.params.n_agents and 0 <= step < self.steps):
-            self.rejected += 1
-            return False
+        """Store one telemetry batch starting at ``step``; False (and counted) if it does not
+        belong to this run.  A record already held is kept and counted as a duplicate."""
         try:
-            tel = telemetry.unpack(values, self.params.stages)
+            batch = telemetry.unpack(values, self.params.stages)
         except ValueError:
             self.rejected += 1
             return False
-        if step >= len(self.have):
-            self._alloc(min(self.steps, max(2 * len(self.have), step + 1)))
-        if self.have[step, agent]:
-            self.duplicates += 1
+        k = len(batch.r)
+        if not (0 <= agent < self.params.n_agents and 0 <= step and step + k <= self.steps):
+            self.rejected += 1
             return False
-        self.stages[step, agent] = tel.x
-        self.r[step, agent] = tel.r
-        self.r_hat[step, agent] = tel.r_hat
-        self.have[step, agent] = True
-        self.counters[agent] = [tel.counters[c] for c in telemetry.COUNTERS]
+        if step + k > len(self.have):
+            self._alloc(min(self.steps, max(2 * len(self.have), step + k)))
+        rows = slice(step, step + k)
+        fresh = ~self.have[rows, agent]
+        self.duplicates += int(k - fresh.sum())
+        idx = np.arange(step, step + k)[fresh]
+        self.stages[idx, agent] = batch.x[fresh]
+        self.r[idx, agent] = batch.r[fresh]
+        self.r_hat[idx, agent] = batch.r_hat[fresh]
+        self.have[idx, agent] = True
+        self.counters[agent] = np.maximum(
+            self.counters[agent], [batch.counters[c] for c in telemetry.COUNTERS]
+        )
         return True
 
     def complete_upto(self) -> int:

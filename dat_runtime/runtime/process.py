@@ -172,7 +172,12 @@ def agent_main(
         )
         sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
         return run_agent(
-            AgentCore(params, agent_id, mode), shim, _clock(rt, epoch), sensor, cfg.run.steps
+            AgentCore(params, agent_id, mode, kalman=rt.kalman),
+            shim,
+            _clock(rt, epoch),
+            sensor,
+            cfg.run.steps,
+            telemetry_every=rt.telemetry_every,
         )
     finally:
         transport.close()
@@ -285,7 +290,7 @@ def _take_telemetry(
             run=run_id,
             sender=agent,
             step=steps // 2,
-            window=steps // 2 + 1,
+            window=steps // 2 + 1,  # the batch's first step is in [0, T)
             n=asm.params.stages,
         )
     except (CodecError, ConfigError):

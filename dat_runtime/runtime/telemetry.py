@@ -1,15 +1,17 @@
-"""Telemetry: what an agent reports to the monitor each step (codec kind TELEMETRY).
+"""Telemetry: what an agent reports to the monitor (codec kind TELEMETRY).
 
-The values of a step-m telemetry payload of agent i, for a run with n stages::
+An agent sends one telemetry payload per batch of K consecutive steps (``runtime.telemetry_every``;
+the last batch of a run may be shorter).  The header's step is the batch's first step s; for a run
+with n stages the values are::
 
-    index      field
-    0 .. n-1   x_i^1(m) … x_i^n(m)   the plant's stage states before u(m) is applied
-    n          r                      the true reference r_i(m) (NaN for an external sensor)
-    n+1        r_hat                  the reference estimate used at step m (r̂_i(m), or z/h)
-    n+2 …      received, injected_drops, lost, late, invalid
-                                      cumulative link counters summed over i's neighbours
+    K records, one per step s, s+1, …, s+K−1, each of n + 2 values:
+        x_i^1(m) … x_i^n(m)   the plant's stage states before u(m) is applied
+        r_i(m)                the true reference (NaN for an external sensor)
+        r̂_i(m)                the reference estimate used at step m (r̂_i(m), or z/h)
+    then 5 values: received, injected_drops, lost, late, invalid — the link counters summed over
+        i's neighbours, cumulative up to step s+K−1
 
-so ``count = n + 2 + 5``.  The monitor checks the count against n before using a payload.
+so ``count = K (n + 2) + 5``.  The monitor rejects a payload whose count does not have this form.
 """
 
 from __future__ import annotations
@@ -21,41 +23,49 @@ from numpy.typing import NDArray
 
 from dat_runtime.transport.base import LinkCounters
 
-__all__ = ["COUNTERS", "size", "pack", "Telemetry", "unpack"]
+__all__ = ["COUNTERS", "record_size", "record", "pack", "Batch", "unpack"]
 
 COUNTERS = ("received", "injected_drops", "lost", "late", "invalid")
 
 
-def size(stages: int) -> int:
-    return stages + 2 + len(COUNTERS)
+def record_size(stages: int) -> int:
+    return stages + 2
 
 
-def pack(x: NDArray[np.float64], r: float, r_hat: float, counters: LinkCounters) -> NDArray:
-    out = np.empty(size(len(x)))
-    n = len(x)
-    out[:n] = x
-    out[n] = r
-    out[n + 1] = r_hat
-    out[n + 2 :] = [getattr(counters, c) for c in COUNTERS]
+def record(x: NDArray[np.float64], r: float, r_hat: float) -> NDArray[np.float64]:
+    """One step's record: x(m), r(m), r̂(m)."""
+    out = np.empty(len(x) + 2)
+    out[:-2] = x
+    out[-2] = r
+    out[-1] = r_hat
     return out
 
 
+def pack(records: list[NDArray[np.float64]], counters: LinkCounters) -> NDArray[np.float64]:
+    return np.concatenate([*records, [float(getattr(counters, c)) for c in COUNTERS]])
+
+
 @dataclass(frozen=True)
-class Telemetry:
-    x: NDArray[np.float64]
-    r: float
-    r_hat: float
+class Batch:
+    x: NDArray[np.float64]  # (K, n)
+    r: NDArray[np.float64]  # (K,)
+    r_hat: NDArray[np.float64]  # (K,)
     counters: dict[str, int]
 
 
-def unpack(values: NDArray[np.float64], stages: int) -> Telemetry:
-    """Split a telemetry vector; raises ValueError if its length does not fit ``stages``."""
-    if len(values) != size(stages):
-        raise ValueError(f"telemetry has {len(values)} values, expected {size(stages)}")
-    n = stages
-    return Telemetry(
-        x=np.array(values[:n]),
-        r=float(values[n]),
-        r_hat=float(values[n + 1]),
-        counters={c: int(v) for c, v in zip(COUNTERS, values[n + 2 :], strict=True)},
+def unpack(values: NDArray[np.float64], stages: int) -> Batch:
+    """Split a telemetry payload; raises ValueError if its length does not fit ``stages``."""
+    size = record_size(stages)
+    body = len(values) - len(COUNTERS)
+    if body < size or body % size:
+        raise ValueError(f"telemetry has {len(values)} values, not K·{size} + {len(COUNTERS)}")
+    rec = np.asarray(values[:body]).reshape(-1, size)
+    tail = values[body:]
+    if not np.all(np.isfinite(tail)) or np.any(tail < 0):
+        raise ValueError("telemetry counters must be finite and non-negative")
+    return Batch(
+        x=rec[:, :stages].copy(),
+        r=rec[:, stages].copy(),
+        r_hat=rec[:, stages + 1].copy(),
+        counters={c: int(v) for c, v in zip(COUNTERS, tail, strict=True)},
     )

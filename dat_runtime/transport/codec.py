@@ -67,6 +67,7 @@ class Kind(enum.IntEnum):
 
 _KINDS = {k.value: k for k in Kind}
 
+
 class Message(NamedTuple):
     """A decoded, validated payload.  ``values`` is a read-only view of the payload bytes."""
 
@@ -88,9 +89,7 @@ def payload_size(count: int) -> int:
     return HEADER_SIZE + 8 * count
 
 
-def encode(
-    kind: Kind, run: int, agent: int, step: int, n: int, values: ArrayLike
-) -> bytes:
+def encode(kind: Kind, run: int, agent: int, step: int, n: int, values: ArrayLike) -> bytes:
     """Encode one payload.  ``values`` is flattened to little-endian float64.
 
     Raises CodecError if a header field does not fit its type.  Values are not checked for
@@ -100,9 +99,7 @@ def encode(
     body = np.ascontiguousarray(values, dtype=_F8).reshape(-1)
     count = body.shape[0]
     if not (0 <= agent < 2**32 and 0 <= n < 2**32 and 0 <= run < _U64 and 0 <= step < _U64):
-        raise CodecError(
-            f"header field out of range: agent={agent} n={n} run_id={run} step={step}"
-        )
+        raise CodecError(f"header field out of range: agent={agent} n={n} run_id={run} step={step}")
     if count > MAX_COUNT:
         raise CodecError(f"{count} values exceed the limit of {MAX_COUNT}")
     try:

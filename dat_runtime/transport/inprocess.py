@@ -177,8 +177,13 @@ class InProcessTransport:
                 continue
             try:
                 msg = codec.decode(
-                    payload, kind=codec.Kind.PREDICTION, run=hub.run_id, sender=j, step=step,
-                    window=0, n=hub.n,
+                    payload,
+                    kind=codec.Kind.PREDICTION,
+                    run=hub.run_id,
+                    sender=j,
+                    step=step,
+                    window=0,
+                    n=hub.n,
                 )
             except CodecError:
                 c.invalid += 1
@@ -195,8 +200,16 @@ class InProcessTransport:
             return
         n = self._hub.n if self._hub.n is not None else 0
         payload = codec.encode(codec.Kind.TELEMETRY, self._hub.run_id, self._agent, step, n, values)
-        sink(codec.decode(payload, kind=codec.Kind.TELEMETRY, run=self._hub.run_id,
-                          sender=self._agent, step=step, window=0))
+        sink(
+            codec.decode(
+                payload,
+                kind=codec.Kind.TELEMETRY,
+                run=self._hub.run_id,
+                sender=self._agent,
+                step=step,
+                window=0,
+            )
+        )
 
     def counters(self) -> dict[int, LinkCounters]:
         """A snapshot of the per-neighbour counters."""
@@ -213,4 +226,3 @@ class InProcessTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-

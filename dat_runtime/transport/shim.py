@@ -146,6 +146,9 @@ class FaultShim:
             p = [_check_prob("drop probability", drop_prob)] * len(self._neighbours)
         self._p = np.asarray(p, dtype=np.float64)
         self._keys = drops.link_keys(seed, trial, self._agent, nb, model)
+        # a few links per agent: draw in Python integers (numpy's call overhead would dominate)
+        self._key_ints = [int(k) for k in np.atleast_1d(self._keys)]
+        self._thresh = [int(t) for t in np.atleast_1d(drops.threshold(self._p))]
         self._latency = latency
         self._burst = (
             BurstChannel(burst, seed, trial, self._agent, nb, model) if burst is not None else None
@@ -179,7 +182,7 @@ class FaultShim:
 
     def theta(self, step: int) -> NDArray[np.bool_]:
         """θ_ij(step) for each neighbour j, in ``neighbours`` order (eq3-2; no burst, no state)."""
-        return drops.delivered(self._keys, self._p, step)
+        return np.array(drops.delivered_ints(self._key_ints, self._thresh, step), dtype=bool)
 
     def collect(self, step: int, deadline: float | None = None) -> Inbox:
         """Inner inbox of step ``step - latency`` with θ_ij(step) = 0 entries set to None."""
