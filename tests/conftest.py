@@ -28,3 +28,35 @@ EXACT = (
 @pytest.fixture
 def paper_params() -> Params:
     return paper()
+
+
+def _our_processes() -> set[int]:
+    """PIDs of dat-runtime agent, monitor, router and bench processes now running."""
+    import subprocess
+
+    out = subprocess.run(
+        ["pgrep", "-f", r"dat_runtime (agent|monitor|router|run)|bench_exchange"],
+        capture_output=True,
+        text=True,
+    )
+    return {int(p) for p in out.stdout.split()}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def nothing_left_running():
+    """Every process a test starts, it stops: checked once the whole session is over."""
+    import os
+    import signal
+    import time
+
+    before = _our_processes()
+    yield
+    deadline = time.monotonic() + 10
+    while (left := _our_processes() - before) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for pid in left:  # do not leave them behind even when failing
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert not left, f"processes left running after the tests: {sorted(left)}"

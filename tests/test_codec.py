@@ -63,8 +63,9 @@ def test_run_id_is_blake2b_of_the_name() -> None:
 )
 def test_prediction_round_trip(values: list[float], agent: int, step: int) -> None:
     payload = codec.encode_prediction(RUN, agent, step, np.array(values))
-    msg = codec.decode_prediction(payload, run=RUN, sender=agent, step=step, window=0,
-                                  n=len(values))
+    msg = codec.decode_prediction(
+        payload, run=RUN, sender=agent, step=step, window=0, n=len(values)
+    )
     assert msg.kind == Kind.PREDICTION and msg.agent == agent and msg.step == step
     assert msg.n == len(values) and msg.run_id == RUN
     assert msg.values.tobytes() == np.array(values, dtype="<f8").tobytes()  # bit-exact, -0.0 too
@@ -76,8 +77,9 @@ def test_telemetry_and_measurement_round_trip() -> None:
     msg = codec.decode(tel, kind=Kind.TELEMETRY, run=RUN, sender=1, step=5, window=0)
     assert msg.n == 10 and np.isnan(msg.values[1]) and msg.values.shape == (3,)
     meas = codec.encode(Kind.MEASUREMENT, RUN, 1, 5, 0, [0.5])
-    assert codec.decode(meas, kind=Kind.MEASUREMENT, run=RUN, sender=1, step=5,
-                        window=0).values.tolist() == [0.5]
+    assert codec.decode(
+        meas, kind=Kind.MEASUREMENT, run=RUN, sender=1, step=5, window=0
+    ).values.tolist() == [0.5]
 
 
 def test_bytearray_and_memoryview_inputs_give_read_only_values() -> None:

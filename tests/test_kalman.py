@@ -71,3 +71,15 @@ def test_estimate_is_unbiased_on_simulated_references() -> None:
     # and the spread is the filter's own steady-state posterior variance p∞ = (1 − k∞) p⁻∞
     p_prior, k_inf = steady_state(0.01, 1.0, 1.0)
     assert err.var() == pytest.approx((1 - k_inf) * p_prior, rel=0.1)
+
+
+def test_numpy_scalar_filter_equals_filterpy() -> None:
+    from dat_runtime.core.kalman import NumpyScalarKalman
+
+    rng = np.random.default_rng(4)
+    a, b = ScalarKalman(0.3, 2.0, 1.5, 0.02, 0.7), NumpyScalarKalman(0.3, 2.0, 1.5, 0.02, 0.7)
+    for k in range(2000):
+        v = float(rng.normal()) * 0.1
+        z = None if k % 7 == 3 else float(rng.normal()) * 2  # missing measurements keep the prior
+        assert a.step(v, z) == pytest.approx(b.step(v, z), rel=1e-12, abs=1e-12)
+        assert a.p == pytest.approx(b.p, rel=1e-12, abs=1e-15)

@@ -196,19 +196,29 @@ def test_empirical_drop_rate_within_5_sigma(model: str, p: float) -> None:
 
 def test_per_link_is_symmetric_and_per_direction_is_not() -> None:
     for model, symmetric in (("per-link", True), ("per-direction", False)):
-        out, _ = _run(PATH, 400, wrap=lambda t, model=model: FaultShim(
-            t, seed=8, drop_prob=0.5, model=model))
+        out, _ = _run(
+            PATH, 400, wrap=lambda t, model=model: FaultShim(t, seed=8, drop_prob=0.5, model=model)
+        )
         same = all((out[m][1][2] is None) == (out[m][2][1] is None) for m in range(400))
         assert same is symmetric
 
 
 def test_per_neighbour_drop_probabilities() -> None:
     probs = {1: 0.0, 2: 1.0, 3: 0.0, 4: 1.0}
-    out, shims = _run(STAR, 50, wrap=lambda t: FaultShim(
-        t, seed=1, drop_prob=probs if t.agent == 0 else 0.0, model="per-direction"))
+    out, shims = _run(
+        STAR,
+        50,
+        wrap=lambda t: FaultShim(
+            t, seed=1, drop_prob=probs if t.agent == 0 else 0.0, model="per-direction"
+        ),
+    )
     assert all(out[m][0][1] is not None and out[m][0][2] is None for m in range(50))
     assert {j: c.injected_drops for j, c in shims[0].counters().items()} == {
-        1: 0, 2: 50, 3: 0, 4: 50}
+        1: 0,
+        2: 50,
+        3: 0,
+        4: 50,
+    }
 
 
 def test_injected_drops_counted_apart_from_network_losses() -> None:

@@ -141,3 +141,14 @@ def test_sparse_lambda2_agrees_with_dense_on_a_large_graph() -> None:
     assert graph.algebraic_connectivity(lap) == pytest.approx(
         0.75 * 2 * (1 - np.cos(np.pi / 50)), rel=1e-8
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 40), prob=st.floats(0.01, 0.5), seed=st.integers(0, 10_000))
+def test_connectivity_agrees_with_scipy(n: int, prob: float, seed: int) -> None:
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    edges = graph.erdos_renyi(n, prob, seed)
+    adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    assert graph.is_connected(edges, n) == (connected_components(adj, directed=False)[0] == 1)

@@ -129,8 +129,12 @@ def test_make_config_from_file_then_overrides(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"mode": "broker"}, {"options": {"no/such/key": 1}}, {"lease_ms": 0},
-     {"config_file": "/nonexistent/z.json5"}],
+    [
+        {"mode": "broker"},
+        {"options": {"no/such/key": 1}},
+        {"lease_ms": 0},
+        {"config_file": "/nonexistent/z.json5"},
+    ],
 )
 def test_make_config_rejects_bad_settings(kwargs: dict) -> None:
     with pytest.raises(ConfigError):
@@ -169,8 +173,21 @@ def test_three_agent_subprocesses_exchange_exactly_what_was_sent(procs) -> None:
     ports, steps, n = free_tcp_ports(3), 300, 7
     run = f"sub{os.getpid()}"
     children = [
-        _spawn(procs, "--agent", str(i), "--k", "3", "--ports", ",".join(map(str, ports)),
-               "--run", run, "--steps", str(steps), "--n", str(n))
+        _spawn(
+            procs,
+            "--agent",
+            str(i),
+            "--k",
+            "3",
+            "--ports",
+            ",".join(map(str, ports)),
+            "--run",
+            run,
+            "--steps",
+            str(steps),
+            "--n",
+            str(n),
+        )
         for i in range(3)
     ]
     for p in children:
@@ -186,10 +203,24 @@ def test_sigkilled_neighbour_is_reported_lost_not_a_hang(procs) -> None:
     graph, n = _path(2), 3
     ports = free_tcp_ports(2)
     run = f"kill{os.getpid()}"
-    child = _spawn(procs, "--agent", "1", "--k", "2", "--ports", ",".join(map(str, ports)),
-                   "--run", run, "--steps", "1000000", "--n", str(n))
-    with ZenohTransport.open(_agent_config(0, graph, ports), run=run, agent=0, neighbours=[1],
-                             n=n, timeout=20.0) as t:
+    child = _spawn(
+        procs,
+        "--agent",
+        "1",
+        "--k",
+        "2",
+        "--ports",
+        ",".join(map(str, ports)),
+        "--run",
+        run,
+        "--steps",
+        "1000000",
+        "--n",
+        str(n),
+    )
+    with ZenohTransport.open(
+        _agent_config(0, graph, ports), run=run, agent=0, neighbours=[1], n=n, timeout=20.0
+    ) as t:
         t.wait_ready(20)
         for m in range(5):
             t.publish(m, _value(0, m, n))
@@ -218,8 +249,9 @@ def _pair(agents, run: str, n: int = 3, **kw):
 
 def _raw(t: ZenohTransport, payload: bytes) -> None:
     """Put raw bytes on ``t``'s prediction key (as a misbehaving agent would)."""
-    t.session.put(keys.predicted(t.run, t.agent), payload,
-                  congestion_control=zenoh.CongestionControl.BLOCK)
+    t.session.put(
+        keys.predicted(t.run, t.agent), payload, congestion_control=zenoh.CongestionControl.BLOCK
+    )
 
 
 def test_invalid_payloads_are_counted_and_discarded(agents) -> None:
@@ -310,22 +342,32 @@ def test_telemetry_and_measurements(agents) -> None:
     t = ts[0]
     with pytest.raises(TransportError, match="telemetry"):
         t.wait_telemetry_ready(0.05)
-    sub = t.session.declare_subscriber(keys.all_telemetry("telemetry"),
-                                       zenoh.handlers.FifoChannel(16))
+    sub = t.session.declare_subscriber(
+        keys.all_telemetry("telemetry"), zenoh.handlers.FifoChannel(16)
+    )
     try:
         t.wait_telemetry_ready(10)
         t.publish_telemetry(3, np.array([1.0, np.nan]))
         sample = sub.recv()
         assert keys.agent_of(str(sample.key_expr), "telemetry") == 0
-        msg = codec.decode(sample.payload.to_bytes(), kind=codec.Kind.TELEMETRY, run=t.run_id,
-                           sender=0, step=3, window=0)
+        msg = codec.decode(
+            sample.payload.to_bytes(),
+            kind=codec.Kind.TELEMETRY,
+            run=t.run_id,
+            sender=0,
+            step=3,
+            window=0,
+        )
         assert msg.values[0] == 1.0 and np.isnan(msg.values[1])
     finally:
         sub.undeclare()
     meas = keys.measurement("telemetry", 0)
     block = zenoh.CongestionControl.BLOCK
-    t.session.put(meas, codec.encode(codec.Kind.MEASUREMENT, t.run_id, 0, 0, 0, [2.5]),
-                  congestion_control=block)
+    t.session.put(
+        meas,
+        codec.encode(codec.Kind.MEASUREMENT, t.run_id, 0, 0, 0, [2.5]),
+        congestion_control=block,
+    )
     t.session.put(meas, b"junk", congestion_control=block)
     got: list = []
     for _ in range(1000):  # local delivery is asynchronous: poll until both are in
@@ -351,16 +393,18 @@ def _child(argv: list[str]) -> int:
     graph, ports = _path(a.k), [int(p) for p in a.ports.split(",")]
     cfg = _agent_config(a.agent, graph, ports)
     bad = 0
-    with ZenohTransport.open(cfg, run=a.run, agent=a.agent, neighbours=graph[a.agent], n=a.n,
-                             timeout=20.0) as t:
+    with ZenohTransport.open(
+        cfg, run=a.run, agent=a.agent, neighbours=graph[a.agent], n=a.n, timeout=20.0
+    ) as t:
         t.wait_ready(30)
         for m in range(a.steps):
             t.publish(m, _value(a.agent, m, a.n))
             inbox = t.collect(m)
             if not t.alive():
                 break  # every neighbour is gone
-            bad += sum(v is None or v.tobytes() != _value(j, m, a.n).tobytes()
-                       for j, v in inbox.items())
+            bad += sum(
+                v is None or v.tobytes() != _value(j, m, a.n).tobytes() for j, v in inbox.items()
+            )
         counters = {str(j): c.as_dict() for j, c in t.counters().items()}
     print(json.dumps({"agent": a.agent, "bad": bad, "counters": counters}), flush=True)
     return 0

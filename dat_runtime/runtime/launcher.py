@@ -69,7 +69,10 @@ def _spawn(name: str, args: list[str], env: dict[str, str]) -> _Child:
         stdout=subprocess.PIPE,
         text=True,
         env=env,
-        start_new_session=True,  # Ctrl-C in the terminal reaches the launcher only
+        start_new_session=False,
+        # stay in the launcher's session: with autogroup scheduling (Linux's default) a session of
+        # its own per process costs the lockstep hand-offs ~25% (measured, 16 agents, 2 cores);
+        # a terminal's Ctrl-C then reaches every child too, and each stops cleanly on its own
     )
     child = _Child(name, proc)
     threading.Thread(target=child.pump, name=f"pump-{name}", daemon=True).start()
