@@ -25,6 +25,16 @@ def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     )
 
 
+def start(*args: str) -> subprocess.Popen[str]:
+    """``python -m dat_runtime ARGS`` in the background, stdout and stderr piped."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def _no_children_left(out: Path) -> None:
     """No agent or monitor of this run (their command lines name its results dir) is running."""
     found = subprocess.run(
@@ -168,12 +178,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(tmp_path: Path) 
     import threading
 
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", "run", "--steps", "1000000", "--out", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start("run", "--steps", "1000000", "--out", str(out))
     err_lines: list[str] = []
     progressing = threading.Event()
 
@@ -214,12 +219,7 @@ def test_router_starts_announces_and_stops_on_sigterm() -> None:
     from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
     (port,) = free_tcp_ports(1)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", "router", "--listen", loopback(port), "--announce"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start("router", "--listen", loopback(port), "--announce")
     try:
         assert proc.stdout.readline().strip() == "READY"
         proc.send_signal(signal.SIGTERM)
@@ -236,12 +236,7 @@ def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
     from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
     (port,) = free_tcp_ports(1)
-    router = subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", "router", "--listen", loopback(port), "--announce"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    router = start("router", "--listen", loopback(port), "--announce")
     procs: list[subprocess.Popen[str]] = []
     out = tmp_path / "routed"
     try:
@@ -256,41 +251,11 @@ def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
             "--set",
             "run.seed=4",
         ]
-        mon = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "dat_runtime",
-                "monitor",
-                *common,
-                "--out",
-                str(out),
-                "--announce",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        mon = start("monitor", *common, "--out", str(out), "--announce")
         procs.append(mon)
         assert mon.stdout.readline().strip() == "READY"
         for i in range(4):
-            procs.append(
-                subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "dat_runtime",
-                        "agent",
-                        "--id",
-                        str(i),
-                        *common,
-                        "--expect-monitor",
-                    ],
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                )
-            )
+            procs.append(start("agent", "--id", str(i), *common, "--expect-monitor"))
         for p in procs[1:]:
             assert p.wait(timeout=120) == 0, p.stderr.read()
         assert mon.wait(timeout=60) == 0, mon.stderr.read()
