@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -37,6 +38,13 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option(
         "--set", help="Override a config value: dotted.key=value (TOML syntax).", show_default=False
+    ),
+]
+RerunOpt = Annotated[
+    str,
+    typer.Option(
+        "--rerun",
+        help="Dashboard: off | 'save FILE.rrd' | 'connect URL' | 'serve [HOST[:PORT]]' | spawn.",
     ),
 ]
 AllowOpt = Annotated[
@@ -140,9 +148,13 @@ def simulate(
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    rerun: RerunOpt = "off",
     allow_inadmissible: AllowOpt = False,
 ) -> None:
-    """Run the vectorised simulator; print the summary and write a results directory."""
+    """Run the vectorised simulator; print the summary and write a results directory.
+
+    ``--rerun`` streams trial 0 to the dashboard (its stages too with ``--all-stages``).
+    """
     from dat_runtime import results
     from dat_runtime.core import theory as th_mod
     from dat_runtime.core.params import Mode
@@ -160,6 +172,9 @@ def simulate(
         },
     )
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    from dat_runtime.dashboard.sink import parse_target
+
+    target = parse_target(rerun)
     out = out or Path("results") / time.strftime("simulate-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     m_trials, t_steps, run_seed = cfg.simulate.trials, cfg.run.steps, cfg.run.seed
@@ -207,6 +222,41 @@ def simulate(
         stages=res.stages,
     )
     _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
+    if target.kind != "off":
+        sink = _open_sink(params, th, final, target)
+        sink.log_steps(
+            np.arange(t_steps),
+            res.x[:, 0],
+            res.r[:, 0],
+            res.r_hat[:, 0],
+            None if res.stages is None else res.stages[:, 0],
+        )
+        sink.close()
+        _keep_serving(sink)
+
+
+def _open_sink(params: Any, th: Any, final: Any, target: Any) -> Any:
+    from dat_runtime.dashboard.sink import RerunSink
+
+    sink = RerunSink(params, th.ratio**params.stages, final.lemma4_error, target)
+    if sink.url:
+        err_console.print(f"rerun: open {sink.url}", markup=False, highlight=False)
+    return sink
+
+
+def _keep_serving(sink: Any) -> None:
+    """With ``--rerun serve`` the viewer runs until Ctrl-C, then stops."""
+    viewer = getattr(sink, "_viewer", None)
+    if viewer is None:
+        return
+    err_console.print(f"rerun: serving {sink.url} — Ctrl-C to stop", markup=False, highlight=False)
+    try:
+        viewer.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.terminate()
+        viewer.wait(10)
 
 
 ConnectOpt = Annotated[
@@ -354,16 +404,19 @@ def monitor(
     idle_timeout: Annotated[
         float, typer.Option(help="Give up after this many quiet seconds.")
     ] = 30.0,
+    rerun: RerunOpt = "off",
     allow_inadmissible: AllowOpt = False,
     announce: AnnounceOpt = False,
 ) -> None:
     """Collect every agent's telemetry, show progress, write the results directory."""
     from dat_runtime import results
+    from dat_runtime.dashboard.sink import parse_target
     from dat_runtime.runtime.process import monitor_main, on_signals
 
     on_signals(die_with_parent=announce)
     cfg = _load(config_path, sets, {})
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    target = parse_target(rerun)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     asm, complete = monitor_main(
@@ -375,6 +428,7 @@ def monitor(
         idle_timeout_s=idle_timeout,
         all_stages=all_stages,
         progress=_LiveLine(cfg.run.steps),
+        dashboard=None if target.kind == "off" else target,
     )
     if not complete:
         err_console.print(
@@ -421,6 +475,7 @@ def run(
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    rerun: RerunOpt = "off",
     connect: Annotated[
         list[str] | None,
         typer.Option(
@@ -456,10 +511,13 @@ def run(
             }
         )
     params = config.resolve(cfg)
+    from dat_runtime.dashboard.sink import parse_target
+
+    parse_target(rerun)  # refuse a bad --rerun before anything starts
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     try:
-        res = launch(cfg, params, out, all_stages=all_stages, connect=connect)
+        res = launch(cfg, params, out, all_stages=all_stages, connect=connect, rerun=rerun)
     except Stopped as why:
         err_console.print(
             f"stopped ({why}); every agent and the monitor were shut down",
@@ -485,6 +543,18 @@ def run(
         markup=False,
         highlight=False,
     )
+
+
+@app.command()
+def plot(
+    dirs: Annotated[list[Path], typer.Argument(help="Results directories (simulate or run).")],
+    out: Annotated[Path, typer.Option(help="Directory for the PNG figures.")] = Path("figures"),
+) -> None:
+    """PNG figures after the paper's Figs. 6-4 (naive), 6-5 (error) and 6-6 (error against δ)."""
+    from dat_runtime.dashboard.plots import plot as make_plots
+
+    for path in make_plots(list(dirs), out):
+        out_console.print(f"wrote {path}", markup=False, highlight=False)
 
 
 def _print_summary(

@@ -111,6 +111,7 @@ def launch(
     *,
     all_stages: bool = False,
     connect: list[str] | None = None,
+    rerun: str = "off",
     extra_env: dict[str, str] | None = None,
 ) -> Launch:
     """Run the whole thing; returns when the monitor has written the results.
@@ -135,6 +136,8 @@ def launch(
         monitor_args += ["--announce", "--overwrite", *extra]
         if all_stages:
             monitor_args.append("--all-stages")
+        if rerun != "off":
+            monitor_args += ["--rerun", rerun]
         monitor = _spawn("monitor", monitor_args, env)
         children.append(monitor)
         _wait_ready([monitor], ready_timeout)

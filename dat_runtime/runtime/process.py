@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from dat_runtime import config as cfg_mod
@@ -199,17 +200,20 @@ def monitor_main(
     idle_timeout_s: float = 30.0,
     all_stages: bool = False,
     progress: Any = None,
+    dashboard: Any = None,
 ) -> tuple[TraceAssembler, bool]:
     """Collect telemetry until every step of every agent is in, the agents are all gone and quiet,
     nothing arrived for ``idle_timeout_s``, or a signal; write the results directory.
 
-    Returns the assembler and whether the run was complete.
+    ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
+    streamed to it as they come in.  Returns the assembler and whether the run was complete.
     """
     rt = cfg.runtime
     keys.validate_run(rt.run)
     steps = cfg.run.steps
     asm = TraceAssembler(params, steps)
     run_id = codec.run_id(rt.run)
+    feed = _DashboardFeed(asm, dashboard) if dashboard is not None else None
     session = zenoh.open(net.zenoh_config(rt.lease_ms))
     stopped = False
     try:
@@ -250,8 +254,11 @@ def monitor_main(
                     break
                 else:
                     time.sleep(0.002)
-                if progress is not None and now - last_report > 0.25:
-                    progress(asm.live())
+                if now - last_report > 0.25:
+                    if progress is not None:
+                        progress(asm.live())
+                    if feed is not None:
+                        feed.update(asm.complete_upto() + 1)
                     last_report = now
         except Stopped:
             stopped = True
@@ -261,6 +268,10 @@ def monitor_main(
         session.close()
     if progress is not None:
         progress(asm.live())
+    if feed is not None:
+        feed.update(int(np.flatnonzero(asm.have.any(axis=1))[-1]) + 1 if asm.have.any() else 0)
+        feed.sink.close()
+        feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
     asm.write(
         out,
         config=cfg.model_dump(mode="json"),
@@ -277,6 +288,41 @@ def monitor_main(
         all_stages=all_stages,
     )
     return asm, asm.done()
+
+
+class _DashboardFeed:
+    """Streams the monitor's completed steps to a Rerun sink, a batch at a time."""
+
+    def __init__(self, asm: TraceAssembler, target: Any) -> None:
+        from dat_runtime.core import theory
+        from dat_runtime.dashboard.sink import RerunSink
+
+        params = asm.params
+        x_star = theory.lemma4(params)[-1]
+        lemma4_error = float(np.linalg.norm(params.r_star.mean() - x_star))
+        self.sink = RerunSink(
+            params,
+            asm.theory.ratio**params.stages,
+            lemma4_error,
+            target,
+            stage_every=max(1, asm.steps // 500),
+        )
+        if self.sink.url:
+            _say(f"rerun: open {self.sink.url}")
+        self._asm = asm
+        self._done = 0
+
+    def update(self, upto: int) -> None:
+        """Log steps [done, upto)."""
+        a, b = self._done, upto
+        if b <= a:
+            return
+        asm = self._asm
+        self.sink.log_steps(
+            np.arange(a, b), asm.stages[a:b, :, -1], asm.r[a:b], asm.r_hat[a:b], asm.stages[a:b]
+        )
+        self.sink.log_network(b - 1, asm.counters[:, 1], asm.counters[:, 2])
+        self._done = b
 
 
 def _take_telemetry(

@@ -1,0 +1,1 @@
+"""The Rerun dashboard (the only package that imports rerun)."""
