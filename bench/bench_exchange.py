@@ -92,7 +92,12 @@ def _child(argv: list[str]) -> int:
     )
     payload = np.linspace(0.0, 1.0, a.n) + i
     with ZenohTransport.open(
-        config, run=a.run, agent=i, neighbours=neighbours, n=a.n, timeout=10.0,
+        config,
+        run=a.run,
+        agent=i,
+        neighbours=neighbours,
+        n=a.n,
+        timeout=10.0,
         poll=(1e-5, a.poll_max),
     ) as t:
         t.wait_ready(60)
@@ -136,8 +141,20 @@ def bare_exchange(
     run = f"bench{os.getpid()}x{time.monotonic_ns()}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child"]
-    args = ["--k", str(k), "--n", str(n), "--steps", str(steps),
-            "--ports", ",".join(map(str, ports)), "--run", run, "--poll-max", str(poll_max_s)]
+    args = [
+        "--k",
+        str(k),
+        "--n",
+        str(n),
+        "--steps",
+        str(steps),
+        "--ports",
+        ",".join(map(str, ports)),
+        "--run",
+        run,
+        "--poll-max",
+        str(poll_max_s),
+    ]
     children: list[subprocess.Popen[str]] = []
     try:
         for i in range(k):

@@ -417,12 +417,13 @@ def monitor(
     cfg = _load(config_path, sets, {})
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
     target = parse_target(rerun)
+    net = _network(connect, listen, zenoh_config, zenoh_mode)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     asm, complete = monitor_main(
         cfg,
         params,
-        _network(connect, listen, zenoh_config, zenoh_mode),
+        net,
         out,
         announce=announce,
         idle_timeout_s=idle_timeout,

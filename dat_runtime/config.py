@@ -34,7 +34,7 @@ DEFAULT_CONFIG_NAME = "paper_example.toml"
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------------------------------- graph
@@ -235,6 +235,9 @@ class RuntimeConfig(_Model):
     """Zenoh session lease: a hung process counts as gone after this."""
     telemetry_every: int = Field(10, ge=1)
     """Steps per telemetry message to the monitor."""
+    start_at: float | None = None
+    """Realtime: the common start time (Unix seconds) of agents started on their own; ``run``
+    sets it for the agents it starts."""
     kalman: Literal["filterpy", "numpy"] = "filterpy"
     """The agent's Kalman filter: filterpy's KalmanFilter, or the same eq4-4 in numpy (an agent
     process without SciPy, about half the memory)."""
@@ -306,9 +309,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         if path.suffix == ".json":
-            return json.loads(path.read_text())
-        with path.open("rb") as f:
-            return tomllib.load(f)
+            data = json.loads(path.read_text())
+        else:
+            with path.open("rb") as f:
+                data = tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -317,6 +321,13 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
     except json.JSONDecodeError as err:
         raise ConfigError(f"{path}: invalid JSON: {err}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read: {err.strerror}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a table of sections")
+    return data
 
 
 def default_dict() -> dict[str, Any]:

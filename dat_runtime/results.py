@@ -115,7 +115,13 @@ def prepare_dir(out: Path, overwrite: bool) -> None:
         raise ConfigError(f"--out {out}: exists and is not a directory")
     if (out / "summary.json").exists() and not overwrite:
         raise ConfigError(f"--out {out}: already holds results; choose another or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot write there: {err.strerror}") from None
 
 
 def write(

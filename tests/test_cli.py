@@ -137,6 +137,10 @@ def test_simulate_modes_and_default_out_dir(tmp_path: Path) -> None:
             "error: graph.agents: Input should be greater than or equal to 2",
         ),
         (["theory", "--stages", "a,b"], "error: --stages 'a,b': expected comma-separated integers"),
+        (
+            ["simulate", "--steps", "3", "--out", "/proc/no/such"],
+            "error: --out /proc/no/such: cannot",
+        ),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_no_traceback(args: list[str], message: str) -> None:

@@ -166,3 +166,35 @@ def test_uniform_initial_references_are_seeded() -> None:
 def test_shipped_configs_load() -> None:
     for path in (ROOT / "configs").glob("*.toml"):
         assert config.resolve(config.load(path)).n_agents >= 2
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        "reference.phi=nan",
+        "reference.initial=inf",
+        "algorithm.epsilon=nan",
+        "init.x=[1, 2, nan, 4]",
+    ],
+)
+def test_nan_and_inf_are_refused(override: str) -> None:
+    with pytest.raises(ConfigError, match="finite number"):
+        config.resolve(config.load(None, [override]))
+
+
+def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes("[graph]\nkind = 'p\xe4th'\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        config.load(latin)
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    with pytest.raises(ConfigError, match="top level must be a table"):
+        config.load(listed, ["run.steps=3"])
+
+
+def test_lemma4_without_alpha_is_nan_not_a_crash() -> None:
+    from dat_runtime.core import theory
+
+    params = paper("algorithm.alpha=0.0", allow_inadmissible=True)
+    assert np.isnan(theory.lemma4(params)).all()

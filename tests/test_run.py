@@ -93,7 +93,10 @@ def test_realtime_run_completes_and_reports_drops(tmp_path: Path) -> None:
     # injected drops follow p = 0.5 (6 directed links × 100 steps); real losses are counted apart
     injected = sum(net["injected_drops"])
     assert abs(injected - 300) < 5 * np.sqrt(600 * 0.25) * 2
-    assert all(v >= 0 for v in net["lost"])
+    # every directed link's step-m message was either received in time or lost (late ones are
+    # first counted lost); the shim's θ is drawn whatever the network did
+    assert sum(net["received"]) + sum(net["lost"]) == 600
+    assert summary["network"]["missing_telemetry"] == 0
     assert "lost" in res.stdout
     _no_children_left(out)
 
@@ -133,11 +136,7 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
             res = cli(
                 "run",
                 "--steps",
-                "400",
-                "--clock",
-                "realtime",
-                "--period-ms",
-                "5",
+                "1500",
                 "--set",
                 "runtime.sensor='external'",
                 "--set",
@@ -158,8 +157,8 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
     assert sent[0] > 100
     got = _trace(out)
     assert np.isnan(got["r"]).all()  # the true reference is unknown to the agents
-    r_hat = got["r_hat"].reshape(400, 4)
-    np.testing.assert_allclose(r_hat[-50:].mean(axis=0), refs, atol=0.1)
+    r_hat = got["r_hat"].reshape(1500, 4)
+    np.testing.assert_allclose(r_hat[-500:].mean(axis=0), refs, atol=0.1)
     # the last stage sits where lem4 puts it for r* = the published references
     params = paper(
         "reference.psi=0.01",
@@ -168,17 +167,28 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
         "reference.input={kind='zero'}",
     )
     x_star = theory.lemma4(params)[-1]
-    x_n = got["x"].reshape(400, 4)
-    np.testing.assert_allclose(x_n[-50:].mean(axis=0), x_star, atol=0.15)
+    x_n = got["x"].reshape(1500, 4)
+    np.testing.assert_allclose(x_n[-500:].mean(axis=0), x_star, atol=0.15)
     _no_children_left(out)
 
 
-def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(tmp_path: Path) -> None:
+@pytest.mark.parametrize("whole_group", [False, True])
+def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
+    tmp_path: Path, whole_group: bool
+) -> None:
+    """SIGINT to the launcher alone, or to its whole process group as a terminal's Ctrl-C does."""
+    import os
     import signal
     import threading
 
     out = tmp_path / "interrupted"
-    proc = start("run", "--steps", "1000000", "--out", str(out))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", "run", "--steps", "1000000", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     err_lines: list[str] = []
     progressing = threading.Event()
 
@@ -192,18 +202,26 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(tmp_path: Path) 
     reader.start()
     try:
         assert progressing.wait(90), "".join(err_lines)
-        proc.send_signal(signal.SIGINT)
+        if whole_group:
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 130, "".join(err_lines)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
         reader.join(10)
     assert any("stopped" in line for line in err_lines)
+    assert not any("Traceback" in line for line in err_lines), "".join(err_lines)
     _no_children_left(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["complete"] is False
-    assert summary["steps_recorded"] > 0
-    assert pq.read_table(out / "trace.parquet").num_rows == summary["steps_recorded"] * 4
+    recorded = summary["steps_recorded"]
+    assert recorded > 0
+    # the agents flushed their telemetry as they stopped: every agent is in every step but the
+    # last few (they stop at slightly different steps)
+    x = _trace(out)["x"].reshape(recorded, 4)
+    assert np.isfinite(x[: max(recorded - 50, 1)]).all()
 
 
 def _agents_running(out: Path) -> int:
@@ -277,5 +295,6 @@ def test_agent_and_monitor_reject_bad_input() -> None:
     assert res.returncode == 2 and "error: --id 9: the graph has agents 0..3" in res.stderr
     res = cli("agent", "--id", "0", "--set", "runtime.run='a/b'")
     assert res.returncode == 2 and "run name 'a/b' contains forbidden characters" in res.stderr
-    res = cli("monitor", "--zenoh-mode", "router")
+    res = cli("monitor", "--zenoh-mode", "router", "--out", "/nonexistent-never-created")
     assert res.returncode == 2 and "--zenoh-mode 'router': expected peer or client" in res.stderr
+    assert not Path("/nonexistent-never-created").exists()  # nothing was created for a bad call

@@ -43,7 +43,12 @@ def _run_threads(params, steps: int, seed: int, telemetry_every: int = 1):
         with FaultShim(transports[i], seed=seed, drop_prob=drop, model=params.drop_model) as t:
             try:
                 results[i] = run_agent(
-                    AgentCore(params, i), t, Lockstep(), SimulatedSensor(params, i, seed), steps
+                    AgentCore(params, i),
+                    t,
+                    Lockstep(),
+                    SimulatedSensor(params, i, seed),
+                    steps,
+                    telemetry_every=telemetry_every,
                 )
             except BaseException as err:  # surfaced below
                 errors.append(err)

@@ -83,8 +83,11 @@ def lemma4(params: Params, stages: int | None = None) -> NDArray[np.float64]:
 
     n = params.stages if stages is None else stages
     lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
-    solve = splu((params.alpha * sp.identity(params.n_agents) + params.eps * lap).tocsc()).solve
     out = np.empty((n, params.n_agents))
+    if params.alpha <= 0:  # αI + εL̄ is singular: lem4 says nothing (it needs α > 0)
+        out.fill(np.nan)
+        return out
+    solve = splu((params.alpha * sp.identity(params.n_agents) + params.eps * lap).tocsc()).solve
     x = params.r_star.astype(np.float64)
     for p in range(n):
         x = solve(params.alpha * x)  # eq5-23: x^{p,*} = (αI + εL̄)^{-1} α x^{p−1,*}

@@ -80,16 +80,20 @@ def _spawn(name: str, args: list[str], env: dict[str, str]) -> _Child:
 
 
 def _stop_all(children: list[_Child], grace_s: float = 5.0) -> None:
-    for c in children:
-        if c.proc.poll() is None:
-            c.proc.send_signal(signal.SIGTERM)
-    end = time.monotonic() + grace_s
-    for c in children:
-        try:
-            c.proc.wait(max(0.0, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            c.proc.kill()
-            c.proc.wait()
+    """Stop the agents first (they flush their last telemetry), then the monitor (it writes)."""
+    agents = [c for c in children if c.name != "monitor"]
+    monitors = [c for c in children if c.name == "monitor"]
+    for group, grace in ((agents, grace_s), (monitors, grace_s + 10.0)):
+        for c in group:
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+        end = time.monotonic() + grace
+        for c in group:
+            try:
+                c.proc.wait(max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
 
 
 def _wait_ready(children: list[_Child], timeout_s: float) -> None:
@@ -157,10 +161,22 @@ def launch(
             a.proc.stdin.write(f"GO {epoch!r}\n")
             a.proc.stdin.flush()
         codes: dict[str, int] = {}
+        # a lockstep run takes at most steps × timeout when every message is late; a realtime one
+        # steps × period; beyond that something hangs
+        rt = cfg.runtime
+        per_step = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
+        limit = 120.0 + cfg.run.steps * per_step
+        end = time.monotonic() + limit
         for a in agents:
-            codes[a.name] = a.proc.wait()
+            try:
+                codes[a.name] = a.proc.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                raise TransportError(f"{a.name} did not finish within {limit:.0f} s") from None
         failed = [n for n, c in codes.items() if c != 0]
-        codes["monitor"] = monitor.proc.wait(timeout=60 + cfg.runtime.timeout_s)
+        try:
+            codes["monitor"] = monitor.proc.wait(timeout=60 + rt.timeout_s)
+        except subprocess.TimeoutExpired:
+            raise TransportError("the monitor did not finish after the agents") from None
         if codes["monitor"] != 0:
             raise TransportError(f"the monitor exited with status {codes['monitor']}")
         if failed:

@@ -11,7 +11,6 @@ monitor still writes what it has.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import sys
@@ -42,6 +41,12 @@ __all__ = ["Network", "Stopped", "agent_main", "monitor_main", "router_main", "o
 
 class Stopped(Exception):
     """SIGTERM or SIGINT arrived."""
+
+
+def ignore_signals() -> None:
+    """From now on SIGTERM, SIGINT and SIGHUP are ignored (used while writing results)."""
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def on_signals(*, die_with_parent: bool = False) -> None:
@@ -108,7 +113,12 @@ def _clock(rt: cfg_mod.RuntimeConfig, epoch: float | None) -> Clock:
     if rt.clock == "lockstep":
         return Lockstep()
     if epoch is None:
-        epoch = math.ceil(time.time()) + 1.0
+        epoch = rt.start_at
+    if epoch is None:
+        raise ConfigError(
+            "runtime.start_at: a realtime agent started on its own needs the common start time "
+            "(Unix seconds), e.g. --set runtime.start_at=$(($(date +%s) + 30)) on every host"
+        )
     return Realtime(rt.period_ms / 1000.0, epoch, rt.collect_fraction)
 
 
@@ -227,7 +237,9 @@ def monitor_main(
             _announce("READY")
         seen: set[int] = set()
         alive: set[int] = set()
-        last_data = time.monotonic()
+        # the idle clock starts once an agent is there (agents may be started by hand, later);
+        # until then the monitor waits ready_timeout_s as well
+        last_data = time.monotonic() + rt.ready_timeout_s
         last_report = 0.0
         try:
             while not asm.done():
@@ -241,6 +253,8 @@ def monitor_main(
                     except (CodecError, ConfigError):
                         continue
                     if tok.kind == zenoh.SampleKind.PUT:
+                        if not seen:
+                            last_data = time.monotonic()
                         alive.add(j)
                         seen.add(j)
                     else:
@@ -262,6 +276,16 @@ def monitor_main(
                     last_report = now
         except Stopped:
             stopped = True
+        ignore_signals()  # from here on a Ctrl-C or the launcher's SIGTERM must not lose results
+        if stopped:
+            # the agents flush their last telemetry batch as they stop: keep draining a moment
+            quiet_until = time.monotonic() + 1.0
+            while time.monotonic() < quiet_until and not asm.done():
+                if (sample := sub.try_recv()) is not None:
+                    _take_telemetry(asm, sample, run_id, rt.run, steps)
+                    quiet_until = max(quiet_until, time.monotonic() + 0.3)
+                else:
+                    time.sleep(0.005)
         while (sample := sub.try_recv()) is not None:
             _take_telemetry(asm, sample, run_id, rt.run, steps)
     finally:
@@ -305,7 +329,7 @@ class _DashboardFeed:
             asm.theory.ratio**params.stages,
             lemma4_error,
             target,
-            stage_every=max(1, asm.steps // 500),
+            stage_every=max(1, asm.steps // 100),  # ~100 tensors a run: the live view needs no more
         )
         if self.sink.url:
             _say(f"rerun: open {self.sink.url}")

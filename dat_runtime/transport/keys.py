@@ -3,7 +3,7 @@
 Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal integer)::
 
     dat/<run>/agent/<i>/predicted     agent i's predictions x̂_i^p(m+τ|m), p = 1..n, one per step
-    dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per step
+    dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per batch of steps
     dat/<run>/agent/<i>/measurement   z_i(m), published by an external sensor for agent i
     dat/<run>/alive/<i>               liveliness token of agent i (declared once it can receive)
 

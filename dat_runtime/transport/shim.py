@@ -12,8 +12,9 @@ Two options go **beyond the paper** (both off by default):
 - ``latency = d >= 0``: a message published at step m is handed to the agent at step m + d, so the
   agent decides with neighbours' predictions that are d steps stale.  θ is still drawn for the
   step m + d at which the message is used, so the random graph L̃(m) is the same as with d = 0;
-  only the data are older.  For m < d nothing has been published yet: the entry is ``None`` and
-  not counted as a drop.  The paper's analysis (Theorem ``theor:conv``) does not cover d > 0.
+  only the data are older.  For m < d nothing has been published yet: the entry is ``None``
+  (a θ_ij(m) = 0 drawn for such a step is still counted in ``injected_drops``).  The paper's
+  analysis (Theorem ``theor:conv``) does not cover d > 0.
 - ``burst``: Gilbert–Elliott loss on top of θ.  Each link carries a two-state Markov chain
   (good/bad, starting good before step 0); at step m the state moves with probability
   ``p_good_to_bad`` / ``p_bad_to_good``, then the message is lost with probability ``loss_good`` or
