@@ -294,9 +294,11 @@ class RerunSink:
         rr = self._rr
         n_agents = self.params.n_agents
         nodes = [str(i) for i in range(n_agents)]
-        self.rec.log("network/graph", rr.GraphNodes(nodes, labels=nodes, colors=self._colors))
+        # the graph itself does not change: static, so it shows at every step
+        self.rec.log("network/graph", rr.GraphNodes(nodes, labels=nodes, colors=self._colors),
+                     static=True)
         edges = [(str(i), str(j)) for i, j in self.params.edges.tolist()]
-        self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"))
+        self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"), static=True)
         labels = [
             f"{i}–{j}: {d:.0%}"
             for (i, j), d in zip(self.params.edges.tolist(), delivery, strict=True)
