@@ -73,6 +73,17 @@ def test_run_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None:
     res = cli("run", "--steps", "200", "--out", str(out), "--rerun", f"save {rrd}")
     assert res.returncode == 0, res.stderr
     _check_recording(rrd, out, 200)
+    # per link: drops injected by the shim, lost by the network, observed delivery rate
+    import json
+
+    per_link = json.loads((out / "summary.json").read_text())["network"]["per_link"]
+    assert len(per_link) == 6  # 3 links, both directions
+    for link in per_link:
+        assert link["delivered"] + link["injected_drops"] == 200 and link["lost"] == 0
+    series = read_scalars(rrd)
+    for i, j in ((0, 1), (1, 2), (2, 3)):
+        steps, rate = series[f"/network/links/{i}-{j}/delivery_rate"]
+        assert steps[-1] == 199 and 0.3 < rate[-1] < 0.7  # p = 0.5
 
 
 @pytest.mark.parametrize("text", ["save out.txt", "connect", "spawn now", "loud"])

@@ -81,6 +81,10 @@ def test_agent_loop_over_shim_equals_simulator(model: str, every: int) -> None:
     assert abs(injected / links - 0.5) < 5 * np.sqrt(0.25 / links) * 2
     # the monitor's counters are the agents' own
     assert asm.counters[:, 1].sum() == injected
+    # per directed link, every step's prediction was either used or dropped by the shim
+    for (i, j), (used, dropped, lost) in asm.link_counters.items():
+        assert used + dropped == steps and lost == 0, (i, j)
+    np.testing.assert_allclose(asm.link_delivery(), 0.5, atol=0.15)
 
 
 def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
@@ -89,7 +93,7 @@ def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
     rec = [telemetry.record(np.full(3, float(m)), 1.0, 2.0) for m in range(5)]
     from dat_runtime.transport.base import LinkCounters
 
-    good = telemetry.pack(rec, LinkCounters(received=5))
+    good = telemetry.pack(rec, LinkCounters(received=5), [(3, 2, 0)])  # agent 0 has 1 neighbour
     assert asm.add(0, 0, good)
     assert not asm.add(0, 0, good[:-1])  # wrong length
     assert not asm.add(0, 18, good)  # runs past the last step

@@ -8,8 +8,10 @@ Entities (timeline ``step``; every series has an explicit colour, one per agent)
     error/agent_<i>         x_i^n(k) − r̄(k)                (Fig. 6-5)
     agents/<i>/r, r_hat, x  r_i(k), r̂_i(k), x_i^n(k)
     stages                  all stages as an n × N tensor per logged step (readable at n = 100)
-    network/graph           the graph, each link labelled with its observed delivery rate
-    network/agent_<i>/injected_drops, lost   cumulative drops seen by agent i
+    network/graph           the graph
+    network/links/<i>-<j>/injected_drops, lost, delivery_rate
+                            per link, both directions: drops injected by the shim, messages lost
+                            by the network, the observed delivery rate (also as text by the graph)
 
 Series go out in column batches (``send_columns``), so logging costs little per step.  Targets:
 ``save`` writes an .rrd file, ``connect`` streams to a running viewer (gRPC URL), ``serve``
@@ -164,7 +166,7 @@ class RerunSink:
                     rr.SeriesLines(names=[f"{what} {i}"], colors=[c], widths=[width]),
                     static=True,
                 )
-        self._log_graph(np.ones(len(params.edges)))
+        self._log_graph()
         blueprint = rrb.Blueprint(
             rrb.Vertical(
                 rrb.Horizontal(
@@ -174,8 +176,11 @@ class RerunSink:
                 rrb.Horizontal(
                     rrb.TimeSeriesView(origin="/agents", name="r, r̂ and xⁿ per agent"),
                     rrb.TensorView(origin="/stages", name="all stages (stage × agent)"),
-                    rrb.GraphView(origin="/network/graph", name="links: delivery rate"),
-                    rrb.TimeSeriesView(origin="/network", name="drops per agent"),
+                    rrb.Vertical(
+                        rrb.GraphView(origin="/network/graph", name="the graph"),
+                        rrb.TextLogView(origin="/network/graph/links", name="link delivery"),
+                    ),
+                    rrb.TimeSeriesView(origin="/network/links", name="drops and delivery per link"),
                 ),
             ),
             collapse_panels=True,
@@ -277,33 +282,33 @@ class RerunSink:
     def log_network(
         self,
         step: int,
-        injected: NDArray[np.int64],
-        lost: NDArray[np.int64],
-        link_delivery: NDArray[np.float64] | None = None,
+        link_counters: dict[tuple[int, int], NDArray[np.int64]],
+        link_delivery: NDArray[np.float64],
     ) -> None:
-        """Cumulative drops per agent (injected by the shim, lost by the network) at ``step``."""
+        """Per link at ``step``: cumulative drops injected by the shim and lost by the network
+        (both directions), and the observed delivery rate, also as a line next to the graph."""
         rr = self._rr
         self.rec.set_time("step", sequence=int(step))
-        for i in range(self.params.n_agents):
-            self.rec.log(f"network/agent_{i}/injected_drops", rr.Scalars(float(injected[i])))
-            self.rec.log(f"network/agent_{i}/lost", rr.Scalars(float(lost[i])))
-        if link_delivery is not None:
-            self._log_graph(link_delivery)
-
-    def _log_graph(self, delivery: NDArray[np.float64]) -> None:
-        rr = self._rr
-        n_agents = self.params.n_agents
-        nodes = [str(i) for i in range(n_agents)]
-        # the graph itself does not change: static, so it shows at every step
-        self.rec.log("network/graph", rr.GraphNodes(nodes, labels=nodes, colors=self._colors),
-                     static=True)
-        edges = [(str(i), str(j)) for i, j in self.params.edges.tolist()]
-        self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"), static=True)
+        for (i, j), rate in zip(self.params.edges.tolist(), link_delivery, strict=True):
+            both = link_counters[(i, j)] + link_counters[(j, i)]
+            self.rec.log(f"network/links/{i}-{j}/injected_drops", rr.Scalars(float(both[1])))
+            self.rec.log(f"network/links/{i}-{j}/lost", rr.Scalars(float(both[2])))
+            self.rec.log(f"network/links/{i}-{j}/delivery_rate", rr.Scalars(float(rate)))
         labels = [
             f"{i}–{j}: {d:.0%}"
-            for (i, j), d in zip(self.params.edges.tolist(), delivery, strict=True)
+            for (i, j), d in zip(self.params.edges.tolist(), link_delivery, strict=True)
         ]
-        self.rec.log("network/graph/links", rr.TextLog("; ".join(labels)))
+        self.rec.log("network/graph/links", rr.TextLog("link delivery " + "; ".join(labels)))
+
+    def _log_graph(self) -> None:
+        """The graph (static: it does not change during a run)."""
+        rr = self._rr
+        nodes = [str(i) for i in range(self.params.n_agents)]
+        self.rec.log(
+            "network/graph", rr.GraphNodes(nodes, labels=nodes, colors=self._colors), static=True
+        )
+        edges = [(str(i), str(j)) for i, j in self.params.edges.tolist()]
+        self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"), static=True)
 
     def close(self) -> None:
         """Flush everything, disconnect; a viewer this sink started keeps running (serve)."""

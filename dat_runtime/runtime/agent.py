@@ -53,6 +53,12 @@ def run_agent(
     t_warm = time.perf_counter()
     batch: list = []
     first = 0
+    delivered = dict.fromkeys(transport.neighbours, 0)  # predictions the algorithm used, per j
+
+    def links() -> list[tuple[int, int, int]]:
+        c = transport.counters()
+        return [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
+
     try:
         for m in clock.steps(steps):
             if stop is not None and stop.is_set():
@@ -63,18 +69,23 @@ def run_agent(
             outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
             transport.publish(m, outgoing)
             inbox = transport.collect(m, clock.deadline(m))
+            for j, x_j in inbox.items():
+                if x_j is not None:
+                    delivered[j] += 1
             batch.append(telemetry.record(core.x, r, core.r_est))  # x(m) before u(m) is applied
             core.decide_and_apply(m, inbox)  # eq4-1, eq4-5
             sensor.advance(m)
             done = m + 1
             if len(batch) == telemetry_every:
                 transport.publish_telemetry(
-                    first, telemetry.pack(batch, total(transport.counters()))
+                    first, telemetry.pack(batch, total(transport.counters()), links())
                 )
                 batch, first = [], done
     finally:
         if batch:
-            transport.publish_telemetry(first, telemetry.pack(batch, total(transport.counters())))
+            transport.publish_telemetry(
+                first, telemetry.pack(batch, total(transport.counters()), links())
+            )
     elapsed = time.perf_counter() - t_warm
     rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
     return AgentResult(done, total(transport.counters()), clock.overruns, rate)

@@ -37,6 +37,12 @@ class TraceAssembler:
         # storage grows with the run (doubling), so a long run costs only what it has recorded
         self._alloc(min(steps, 1024))
         self.counters = np.zeros((params.n_agents, len(telemetry.COUNTERS)), dtype=np.int64)
+        # per directed link j → i: (delivered, injected_drops, lost), as agent i last reported
+        self.link_counters = {
+            (i, j): np.zeros(len(telemetry.LINK_COUNTERS), dtype=np.int64)
+            for i in range(params.n_agents)
+            for j, _ in params.neighbours(i)
+        }
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
@@ -57,7 +63,8 @@ class TraceAssembler:
         """Store one telemetry batch starting at ``step``; False (and counted) if it does not
         belong to this run.  A record already held is kept and counted as a duplicate."""
         try:
-            batch = telemetry.unpack(values, self.params.stages)
+            degree = len(self.params.neighbours(agent)) if 0 <= agent < self.params.n_agents else 0
+            batch = telemetry.unpack(values, self.params.stages, degree)
         except ValueError:
             self.rejected += 1
             return False
@@ -78,6 +85,8 @@ class TraceAssembler:
         self.counters[agent] = np.maximum(
             self.counters[agent], [batch.counters[c] for c in telemetry.COUNTERS]
         )
+        for (j, _), row in zip(self.params.neighbours(agent), batch.links, strict=True):
+            self.link_counters[(agent, j)] = np.maximum(self.link_counters[(agent, j)], row)
         return True
 
     def complete_upto(self) -> int:
@@ -123,10 +132,19 @@ class TraceAssembler:
             self.params, self.theory, self.stages[k : k + 1, :, -1], self.r[k : k + 1], k
         )
         network = {c: self.counters[:, idx].tolist() for idx, c in enumerate(telemetry.COUNTERS)}
+        links = [
+            {
+                "receiver": i,
+                "sender": j,
+                **dict(zip(telemetry.LINK_COUNTERS, v.tolist(), strict=True)),
+            }
+            for (i, j), v in sorted(self.link_counters.items())
+        ]
         extra = {
             "steps_recorded": upto,
             "network": {
                 "per_agent": network,
+                "per_link": links,
                 "missing_telemetry": int((~self.have[:upto]).sum()),
                 "rejected_telemetry": self.rejected,
                 "duplicate_telemetry": self.duplicates,
@@ -146,3 +164,13 @@ class TraceAssembler:
             stages=st[:, None] if all_stages else None,
         )
         return final
+
+    def link_delivery(self) -> NDArray[np.float64]:
+        """Observed delivery rate of each undirected link (edge order): predictions used over
+        steps done, both directions."""
+        done = max(self.complete_upto() + 1, 1)
+        out = np.empty(len(self.params.edges))
+        for e, (i, j) in enumerate(self.params.edges.tolist()):
+            used = self.link_counters[(i, j)][0] + self.link_counters[(j, i)][0]
+            out[e] = used / (2 * done)
+        return out

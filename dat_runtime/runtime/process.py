@@ -345,7 +345,7 @@ class _DashboardFeed:
         self.sink.log_steps(
             np.arange(a, b), asm.stages[a:b, :, -1], asm.r[a:b], asm.r_hat[a:b], asm.stages[a:b]
         )
-        self.sink.log_network(b - 1, asm.counters[:, 1], asm.counters[:, 2])
+        self.sink.log_network(b - 1, asm.link_counters, asm.link_delivery())
         self._done = b
 
 

@@ -10,8 +10,11 @@ with n stages the values are::
         r̂_i(m)                the reference estimate used at step m (r̂_i(m), or z/h)
     then 5 values: received, injected_drops, lost, late, invalid — the link counters summed over
         i's neighbours, cumulative up to step s+K−1
+    then, for each neighbour j of i in increasing id order, 3 values: delivered (predictions of j
+        the algorithm used), injected_drops and lost on the link j → i, cumulative likewise
 
-so ``count = K (n + 2) + 5``.  The monitor rejects a payload whose count does not have this form.
+so ``count = K (n + 2) + 5 + 3 d_i`` for an agent with d_i neighbours.  The monitor rejects a
+payload whose count does not have this form.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ from numpy.typing import NDArray
 
 from dat_runtime.transport.base import LinkCounters
 
-__all__ = ["COUNTERS", "record_size", "record", "pack", "Batch", "unpack"]
+__all__ = ["COUNTERS", "LINK_COUNTERS", "record_size", "record", "pack", "Batch", "unpack"]
 
 COUNTERS = ("received", "injected_drops", "lost", "late", "invalid")
+LINK_COUNTERS = ("delivered", "injected_drops", "lost")
 
 
 def record_size(stages: int) -> int:
@@ -41,8 +45,15 @@ def record(x: NDArray[np.float64], r: float, r_hat: float) -> NDArray[np.float64
     return out
 
 
-def pack(records: list[NDArray[np.float64]], counters: LinkCounters) -> NDArray[np.float64]:
-    return np.concatenate([*records, [float(getattr(counters, c)) for c in COUNTERS]])
+def pack(
+    records: list[NDArray[np.float64]],
+    counters: LinkCounters,
+    links: list[tuple[int, int, int]] = (),
+) -> NDArray[np.float64]:
+    """A payload: the records, the summed counters, then (delivered, injected, lost) per neighbour
+    in increasing neighbour id order."""
+    tail = [float(getattr(counters, c)) for c in COUNTERS]
+    return np.concatenate([*records, tail, np.asarray(links, dtype=np.float64).ravel()])
 
 
 @dataclass(frozen=True)
@@ -51,21 +62,27 @@ class Batch:
     r: NDArray[np.float64]  # (K,)
     r_hat: NDArray[np.float64]  # (K,)
     counters: dict[str, int]
+    links: NDArray[np.int64]  # (d, 3): delivered, injected_drops, lost per neighbour
 
 
-def unpack(values: NDArray[np.float64], stages: int) -> Batch:
-    """Split a telemetry payload; raises ValueError if its length does not fit ``stages``."""
+def unpack(values: NDArray[np.float64], stages: int, degree: int = 0) -> Batch:
+    """Split a telemetry payload of an agent with ``degree`` neighbours; raises ValueError if its
+    length does not fit."""
     size = record_size(stages)
-    body = len(values) - len(COUNTERS)
+    extra = len(COUNTERS) + len(LINK_COUNTERS) * degree
+    body = len(values) - extra
     if body < size or body % size:
-        raise ValueError(f"telemetry has {len(values)} values, not K·{size} + {len(COUNTERS)}")
+        raise ValueError(f"telemetry has {len(values)} values, not K·{size} + {extra}")
     rec = np.asarray(values[:body]).reshape(-1, size)
-    tail = values[body:]
-    if not np.all(np.isfinite(tail)) or np.any(tail < 0):
-        raise ValueError("telemetry counters must be finite and non-negative")
+    tail = np.asarray(values[body : body + len(COUNTERS)])
+    link_values = np.asarray(values[body + len(COUNTERS) :])
+    for part in (tail, link_values):
+        if not np.all(np.isfinite(part)) or np.any(part < 0):
+            raise ValueError("telemetry counters must be finite and non-negative")
     return Batch(
         x=rec[:, :stages].copy(),
         r=rec[:, stages].copy(),
         r_hat=rec[:, stages + 1].copy(),
         counters={c: int(v) for c, v in zip(COUNTERS, tail, strict=True)},
+        links=link_values.reshape(degree, len(LINK_COUNTERS)).astype(np.int64),
     )
