@@ -577,6 +577,13 @@ def _print_summary(
     t.add_row("δ(k) = (α/β)^n ‖r̃(k)‖ (mean)", _fmt(final.delta), "")
     t.add_row("max_i |mean x_i^n − x_i^{n,*}| / SE", _fmt(final.max_lemma4_z, 3), "")
     out_console.print(t)
+    if trials == 1:
+        out_console.print(
+            "one trial: the expectation of eq3-5 is that run's own error, noise included; "
+            "`dat-runtime simulate --trials M` estimates it (and its standard error) over M runs",
+            markup=False,
+            highlight=False,
+        )
     out_console.print(f"results written to {out}/ (summary.json, trace.parquet)")
 
 
