@@ -139,6 +139,7 @@ class RerunSink:
         self._ratio_n = ratio_n
         self._lemma4 = lemma4_error
         self._stage_every = max(1, stage_every)
+        self._range = (np.inf, -np.inf)
         self._viewer: subprocess.Popen | None = None
         self.url = ""
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
@@ -274,10 +275,26 @@ class RerunSink:
             col(f"agents/{i}/r_hat", r_hat[:, i])
             col(f"agents/{i}/x", x_n[:, i])
         if stages is not None:
+            # one colour scale for the whole run: the span of the references (the stages settle
+            # inside it), widened by any stage that leaves it
+            lo, hi = float(np.nanmin(r)), float(np.nanmax(r))
+            self._range = (min(lo, self._range[0]), max(hi, self._range[1]))
             for k, m in enumerate(steps):
                 if m % self._stage_every == 0:
+                    x = stages[k].T
+                    lo, hi = (
+                        min(self._range[0], float(x.min())),
+                        max(self._range[1], float(x.max())),
+                    )
                     self.rec.set_time("step", sequence=int(m))
-                    self.rec.log("stages", rr.Tensor(stages[k].T, dim_names=["stage", "agent"]))
+                    self.rec.log(
+                        "stages",
+                        rr.Tensor(
+                            x,
+                            dim_names=["stage", "agent"],
+                            value_range=(lo, hi if hi > lo else lo + 1),
+                        ),
+                    )
 
     def log_network(
         self,
