@@ -28,7 +28,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 out_console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # a line of text stays one line
 
 ConfigArg = Annotated[
     Path | None,
@@ -382,7 +382,8 @@ def agent(
     rss, uss = _memory_mb()
     err_console.print(
         f"agent {agent_id}: {res.steps_done} steps at {res.steps_per_s:.0f} steps/s, "
-        f"RSS {rss:.1f} MB, USS {uss:.1f} MB; received {c.received}, "
+        f"RSS {rss:.1f} MB, USS {uss:.1f} MB (RSS after warm-up {res.rss_warm_mb:.1f} MB); "
+        f"received {c.received}, "
         f"injected drops {c.injected_drops}, "
         f"lost {c.lost}, late {c.late}, invalid {c.invalid}",
         markup=False,

@@ -231,8 +231,9 @@ class RuntimeConfig(_Model):
     latency: int = Field(0, ge=0)
     """Extra neighbour latency d in steps (beyond the paper: predictions arrive d steps late)."""
     burst: BurstConfig | None = None
-    lease_ms: int = Field(1000, ge=100)
-    """Zenoh session lease: a hung process counts as gone after this."""
+    lease_ms: int = Field(3000, ge=100)
+    """Zenoh session lease: a hung process counts as gone after this (too short a lease makes
+    busy processes look gone: 1 s was not enough for 32 agents on 2 cores)."""
     telemetry_every: int = Field(10, ge=1)
     """Steps per telemetry message to the monitor."""
     start_at: float | None = None

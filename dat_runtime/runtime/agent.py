@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ class AgentResult:
     counters: LinkCounters
     overruns: int
     steps_per_s: float  # steady rate: from the end of the warm-up (a tenth, at most 100 steps)
+    rss_warm_mb: float  # resident memory at the end of the warm-up (Linux; NaN elsewhere)
 
 
 def run_agent(
@@ -50,6 +52,7 @@ def run_agent(
     """
     done = 0
     warmup = min(100, steps // 10)
+    rss_warm = float("nan")
     t_warm = time.perf_counter()
     batch: list = []
     first = 0
@@ -65,6 +68,7 @@ def run_agent(
                 break
             if m == warmup:
                 t_warm = time.perf_counter()
+                rss_warm = rss_mb()
             z, r = sensor.read(m)
             outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
             transport.publish(m, outgoing)
@@ -88,4 +92,14 @@ def run_agent(
             )
     elapsed = time.perf_counter() - t_warm
     rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
-    return AgentResult(done, total(transport.counters()), clock.overruns, rate)
+    return AgentResult(done, total(transport.counters()), clock.overruns, rate, rss_warm)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MB (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return float("nan")

@@ -262,7 +262,7 @@ def monitor_main(
                 now = time.monotonic()
                 if got:
                     last_data = now
-                elif seen and not alive and now - last_data > 1.0:
+                elif seen and not alive and now - last_data > 3.0:
                     break  # every agent that was here is gone, and nothing more is arriving
                 elif now - last_data > idle_timeout_s:
                     break
