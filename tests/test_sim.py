@@ -137,3 +137,28 @@ def test_large_sparse_graph_runs_without_dense_matrices() -> None:
     )
     res = simulate(params, trials=2, steps=20, seed=0)
     assert res.x.shape == (20, 2, 3000) and np.isfinite(res.x).all()
+
+
+@pytest.mark.parametrize("mode", [Mode.NAIVE, Mode.NO_PREDICTOR])
+def test_simulator_equals_core_in_the_diverging_modes(mode: Mode) -> None:
+    """Same equations in the baselines too (relative tolerance: the values grow geometrically)."""
+    params = paper("network.drop_model='per-direction'")
+    ref = run_network(params, 120, seed=6, mode=mode, all_stages=True)
+    sim = simulate(params, trials=1, steps=120, seed=6, mode=mode, all_stages=True)
+    assert np.abs(ref.stages).max() > 1e3  # it does diverge
+    np.testing.assert_allclose(sim.stages[:, 0], ref.stages, rtol=1e-9, atol=1e-9)
+
+
+def test_stationary_error_decreases_with_stages_under_drops() -> None:
+    """The paper example as it is (p = 0.5, noisy references): n = 1, 10, 100."""
+    errs = []
+    for stages in (1, 10, 100):
+        params = paper(f"algorithm.stages={stages}")
+        m = 300
+        res = simulate(params, trials=m, steps=700, seed=9)
+        err = res.x[-1] - res.r[-1].mean(axis=1, keepdims=True)
+        mean = err.mean(axis=0)
+        se = (err @ (mean / np.linalg.norm(mean))).std(ddof=1) / np.sqrt(m)
+        errs.append((np.linalg.norm(mean), se))
+    (e1, s1), (e10, s10), (e100, _) = errs
+    assert e1 - 4 * s1 > e10 + 4 * s10 and e10 - 4 * s10 > e100
