@@ -223,16 +223,22 @@ def simulate(
     )
     _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
     if target.kind != "off":
+        from dat_runtime.runtime.process import on_signals
+
+        on_signals()  # SIGTERM too must stop a served viewer
         sink = _open_sink(params, th, final, target)
-        sink.log_steps(
-            np.arange(t_steps),
-            res.x[:, 0],
-            res.r[:, 0],
-            res.r_hat[:, 0],
-            None if res.stages is None else res.stages[:, 0],
-        )
-        sink.close()
-        _keep_serving(sink)
+        try:
+            sink.log_steps(
+                np.arange(t_steps),
+                res.x[:, 0],
+                res.r[:, 0],
+                res.r_hat[:, 0],
+                None if res.stages is None else res.stages[:, 0],
+            )
+            sink.close()
+            _keep_serving(sink)
+        finally:
+            sink.stop_viewer()
 
 
 def _open_sink(params: Any, th: Any, final: Any, target: Any) -> Any:
@@ -245,18 +251,19 @@ def _open_sink(params: Any, th: Any, final: Any, target: Any) -> Any:
 
 
 def _keep_serving(sink: Any) -> None:
-    """With ``--rerun serve`` the viewer runs until Ctrl-C, then stops."""
+    """With ``--rerun serve`` the viewer runs until Ctrl-C (or SIGTERM), then stops."""
+    from dat_runtime.runtime.process import Stopped
+
     viewer = getattr(sink, "_viewer", None)
     if viewer is None:
         return
     err_console.print(f"rerun: serving {sink.url} — Ctrl-C to stop", markup=False, highlight=False)
     try:
         viewer.wait()
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Stopped):
         pass
     finally:
-        viewer.terminate()
-        viewer.wait(10)
+        sink.stop_viewer()
 
 
 ConnectOpt = Annotated[
@@ -555,6 +562,8 @@ def plot(
     """PNG figures after the paper's Figs. 6-4 (naive), 6-5 (error) and 6-6 (error against δ)."""
     from dat_runtime.dashboard.plots import plot as make_plots
 
+    if out.exists() and not out.is_dir():
+        raise DatError(f"--out {out}: exists and is not a directory")
     for path in make_plots(list(dirs), out):
         out_console.print(f"wrote {path}", markup=False, highlight=False)
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import colorsys
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -56,16 +57,27 @@ def parse_target(text: str | None) -> Target:
     kind, _, arg = text.strip().partition(" ")
     arg = arg.strip()
     if kind == "save" and arg.endswith(".rrd"):
+        folder = os.path.dirname(os.path.abspath(arg))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise ConfigError(f"--rerun {text!r}: cannot write into {folder}")
         return Target("save", arg)
-    if kind == "connect" and arg:
+    if kind == "connect" and re.fullmatch(r"rerun(\+https?)?://[^\s/]+(/\S*)?", arg):
         return Target("connect", arg)
     if kind == "serve":
+        host, _, port = (arg or "127.0.0.1").partition(":")
+        if not host or (port and not (port.isdigit() and 0 < int(port) < 65536)):
+            raise ConfigError(f"--rerun {text!r}: expected serve HOST[:PORT]")
         return Target("serve", arg or "127.0.0.1")
     if kind == "spawn" and not arg:
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise ConfigError(
+                "--rerun spawn: no display here (DISPLAY is not set); use 'serve' and open "
+                "the printed URL in a browser, or 'save FILE.rrd'"
+            )
         return Target("spawn")
     raise ConfigError(
-        f"--rerun {text!r}: expected off, 'save FILE.rrd', 'connect URL', 'serve [HOST[:PORT]]' "
-        "or spawn"
+        f"--rerun {text!r}: expected off, 'save FILE.rrd', 'connect rerun+http://HOST:PORT/proxy', "
+        "'serve [HOST[:PORT]]' or spawn"
     )
 
 
@@ -190,6 +202,13 @@ class RerunSink:
 
     # -- targets -------------------------------------------------------------------------------
     def _open(self, target: Target) -> None:
+        try:
+            self._open_target(target)
+        except RuntimeError as err:  # rerun's own failures (file, endpoint)
+            self.stop_viewer()
+            raise ConfigError(f"--rerun {target.kind} {target.arg}: {err}") from None
+
+    def _open_target(self, target: Target) -> None:
         rec = self.rec
         if target.kind == "save":
             rec.save(target.arg)
@@ -239,6 +258,7 @@ class RerunSink:
                     break
             except OSError:
                 if self._viewer.poll() is not None or time.monotonic() > deadline:
+                    self.stop_viewer()
                     raise ConfigError(
                         f"--rerun serve: the viewer did not start on {host}"
                     ) from None
@@ -275,17 +295,19 @@ class RerunSink:
             col(f"agents/{i}/r_hat", r_hat[:, i])
             col(f"agents/{i}/x", x_n[:, i])
         if stages is not None:
-            # one colour scale for the whole run: the span of the references (the stages settle
-            # inside it), widened by any stage that leaves it
-            lo, hi = float(np.nanmin(r)), float(np.nanmax(r))
-            self._range = (min(lo, self._range[0]), max(hi, self._range[1]))
+            # one colour scale: the span of the references and of the stages seen so far (NaN,
+            # as an external sensor's unknown r, is left out)
+            for v in (r, stages):
+                finite = v[np.isfinite(v)]
+                if finite.size:
+                    self._range = (
+                        min(self._range[0], float(finite.min())),
+                        max(self._range[1], float(finite.max())),
+                    )
+            lo, hi = self._range
             for k, m in enumerate(steps):
                 if m % self._stage_every == 0:
                     x = stages[k].T
-                    lo, hi = (
-                        min(self._range[0], float(x.min())),
-                        max(self._range[1], float(x.max())),
-                    )
                     self.rec.set_time("step", sequence=int(m))
                     self.rec.log(
                         "stages",
@@ -328,11 +350,17 @@ class RerunSink:
         self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"), static=True)
 
     def close(self) -> None:
-        """Flush everything, disconnect; a viewer this sink started keeps running (serve)."""
+        """Flush (at most 10 s: a viewer that went away must not hang us) and disconnect; a viewer
+        this sink started keeps running (serve).  Raises ConfigError if the data could not go."""
         try:
-            self.rec.flush()
+            self.rec.flush(timeout_sec=10.0)
+        except RuntimeError as err:
+            raise ConfigError(f"--rerun: the dashboard data could not be sent: {err}") from None
         finally:
-            self.rec.disconnect()
+            try:
+                self.rec.disconnect()
+            except RuntimeError:
+                pass
 
     def stop_viewer(self) -> None:
         """Stop the viewer this sink started (``serve``), if any."""

@@ -168,9 +168,9 @@ class TraceAssembler:
     def link_delivery(self) -> NDArray[np.float64]:
         """Observed delivery rate of each undirected link (edge order): predictions used over
         steps done, both directions."""
-        done = max(self.complete_upto() + 1, 1)
+        reported = self.have.sum(axis=0)  # steps each agent (as a receiver) has reported
         out = np.empty(len(self.params.edges))
         for e, (i, j) in enumerate(self.params.edges.tolist()):
             used = self.link_counters[(i, j)][0] + self.link_counters[(j, i)][0]
-            out[e] = used / (2 * done)
+            out[e] = used / max(int(reported[i] + reported[j]), 1)
         return out

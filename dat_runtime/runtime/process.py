@@ -223,10 +223,12 @@ def monitor_main(
     steps = cfg.run.steps
     asm = TraceAssembler(params, steps)
     run_id = codec.run_id(rt.run)
-    feed = _DashboardFeed(asm, dashboard) if dashboard is not None else None
+    feed: _DashboardFeed | None = None
     session = zenoh.open(net.zenoh_config(rt.lease_ms))
     stopped = False
     try:
+        if dashboard is not None:
+            feed = _DashboardFeed(asm, dashboard)
         sub = session.declare_subscriber(
             keys.all_telemetry(rt.run), zenoh.handlers.FifoChannel(65536)
         )
@@ -288,14 +290,14 @@ def monitor_main(
                     time.sleep(0.005)
         while (sample := sub.try_recv()) is not None:
             _take_telemetry(asm, sample, run_id, rt.run, steps)
+    except BaseException:
+        if feed is not None:
+            feed.sink.stop_viewer()
+        raise
     finally:
         session.close()
     if progress is not None:
         progress(asm.live())
-    if feed is not None:
-        feed.update(int(np.flatnonzero(asm.have.any(axis=1))[-1]) + 1 if asm.have.any() else 0)
-        feed.sink.close()
-        feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
     asm.write(
         out,
         config=cfg.model_dump(mode="json"),
@@ -311,6 +313,14 @@ def monitor_main(
         },
         all_stages=all_stages,
     )
+    if feed is not None:  # after the results are safe: the dashboard can only fail on its own
+        try:
+            feed.update(int(np.flatnonzero(asm.have.any(axis=1))[-1]) + 1 if asm.have.any() else 0)
+            feed.sink.close()
+        except ConfigError as err:
+            _say(f"monitor: {err}")
+        finally:
+            feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
     return asm, asm.done()
 
 
