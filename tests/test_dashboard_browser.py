@@ -1,7 +1,7 @@
 """The served web viewer, opened in a real headless Chromium over the DevTools protocol.
 
-The test asserts the dashboard was drawn: the screenshot has many distinct colours in the viewer's
-canvas (not a blank, loading or error screen) and the page shows no crash text.  The screenshot is
+The test asserts the dashboard was drawn: the page's screenshot has many distinct colours (the
+plots' lines, not a blank, loading or error screen) and no crash text.  The screenshot is
 kept under ``artifacts/`` (CI keeps it).  CI installs Debian's chromium (.ci/run); elsewhere the
 test is skipped when no chromium is installed.
 """
