@@ -297,20 +297,6 @@ ZenohModeOpt = Annotated[
 AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
 
 
-def _memory_mb() -> tuple[float, float]:
-    """(RSS, USS) of this process in MB (Linux): resident, and private to it (not shared)."""
-    rss = uss = float("nan")
-    try:
-        with open("/proc/self/smaps_rollup") as f:
-            fields = dict(line.split(":", 1) for line in f if ":" in line)
-        kb = {k.strip(): int(v.split()[0]) for k, v in fields.items() if v.strip().endswith("kB")}
-        rss = kb["Rss"] / 1024
-        uss = (kb["Private_Clean"] + kb["Private_Dirty"]) / 1024
-    except (OSError, KeyError, ValueError):
-        pass
-    return rss, uss
-
-
 def _network(connect, listen, zenoh_config, zenoh_mode):
     from dat_runtime.runtime.process import Network
 
@@ -386,7 +372,9 @@ def agent(
     except Stopped:
         sys.exit(143)
     c = res.counters
-    rss, uss = _memory_mb()
+    from dat_runtime.runtime.agent import memory_mb
+
+    rss, uss = memory_mb()
     err_console.print(
         f"agent {agent_id}: {res.steps_done} steps at {res.steps_per_s:.0f} steps/s, "
         f"RSS {rss:.1f} MB, USS {uss:.1f} MB (RSS after warm-up {res.rss_warm_mb:.1f} MB); "

@@ -24,7 +24,7 @@ from dat_runtime.core import theory
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError
 
-__all__ = ["Final", "error_series", "final_figures", "read_summary", "read_trace", "write"]
+__all__ = ["Final", "final_figures", "read_summary", "read_trace", "write"]
 
 FORMAT_VERSION = 1
 
@@ -42,19 +42,6 @@ class Final:
     lemma4_error: float  # ‖r̄* 1 − x^{n,*}‖₂ predicted by lem4
     bound: float  # (α/β)^n ‖r̃*‖₂ of theor:conv
     max_lemma4_z: float  # max over agents of |mean x_i^n(k) − x_i^{n,*}| / SE (NaN for one trial)
-
-
-def error_series(
-    x: NDArray[np.float64], r: NDArray[np.float64], ratio_n: float
-) -> dict[str, NDArray]:
-    """Per-step figures from (T, M, N) arrays of x^n and r."""
-    r_bar = r.mean(axis=2, keepdims=True)
-    err = x - r_bar
-    return {
-        "error_of_mean": np.linalg.norm(err.mean(axis=1), axis=1),
-        "mean_error_norm": np.linalg.norm(err, axis=2).mean(axis=1),
-        "delta": ratio_n * np.linalg.norm(r - r_bar, axis=2).mean(axis=1),
-    }
 
 
 def _se(samples: NDArray[np.float64]) -> float:

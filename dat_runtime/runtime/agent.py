@@ -103,3 +103,16 @@ def rss_mb() -> float:
         return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def memory_mb() -> tuple[float, float]:
+    """(RSS, USS) of this process in MB (Linux): resident, and private to it (not shared)."""
+    try:
+        with open("/proc/self/smaps_rollup") as f:
+            kb = {
+                k.strip(): int(v.split()[0])
+                for k, v in (line.split(":", 1) for line in f if line.strip().endswith("kB"))
+            }
+        return kb["Rss"] / 1024, (kb["Private_Clean"] + kb["Private_Dirty"]) / 1024
+    except (OSError, KeyError, ValueError):
+        return float("nan"), float("nan")
