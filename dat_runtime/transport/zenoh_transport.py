@@ -345,11 +345,7 @@ class ZenohTransport:
             # is still taken
             self._poll_liveliness()
             now = time.monotonic()
-            waiting = [
-                j
-                for j in waiting
-                if not self._drain(j) and self._expected(j, now) and not self._passed(j, step)
-            ]
+            waiting = [j for j in waiting if not self._drain(j) and self._expected(j, now)]
             if not waiting or now >= end:
                 break
             pause = min(max(pause * 2.0, first), top, end - now)
@@ -425,11 +421,6 @@ class ZenohTransport:
             else:
                 pending[msg.step] = msg.values
         return self._step in pending
-
-    def _passed(self, j: int, step: int) -> bool:
-        """Whether j already sent a later step: one publisher's messages arrive in order, so its
-        step-``step`` message is not coming (after a partition, j ran ahead without us)."""
-        return any(s > step for s in self._pending[j])
 
     def _expected(self, j: int, now: float) -> bool:
         """Whether j's message can still come: j is alive, or vanished less than the grace ago
