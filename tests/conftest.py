@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from dat_runtime import config
@@ -30,8 +32,16 @@ def paper_params() -> Params:
     return paper()
 
 
+_SESSION_MARK = "DAT_TEST_SESSION"
+
+
 def _our_processes() -> set[int]:
-    """PIDs of dat-runtime agent, monitor, router and bench processes now running."""
+    """PIDs of the dat-runtime agent, monitor, router and bench processes this session started.
+
+    Every child inherits the session's mark in its environment, so processes of other sessions on
+    the same machine are never counted (nor stopped).
+    """
+    import os
     import subprocess
 
     out = subprocess.run(
@@ -39,16 +49,27 @@ def _our_processes() -> set[int]:
         capture_output=True,
         text=True,
     )
-    return {int(p) for p in out.stdout.split()}
+    mark = f"{_SESSION_MARK}={os.environ.get(_SESSION_MARK, '')}".encode()
+    ours = set()
+    for pid in (int(p) for p in out.stdout.split()):
+        try:
+            env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if mark in env:
+            ours.add(pid)
+    return ours
 
 
 @pytest.fixture(scope="session", autouse=True)
 def nothing_left_running():
     """Every process a test starts, it stops: checked once the whole session is over."""
     import os
+    import secrets
     import signal
     import time
 
+    os.environ[_SESSION_MARK] = secrets.token_hex(8)
     before = _our_processes()
     yield
     deadline = time.monotonic() + 10
