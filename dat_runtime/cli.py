@@ -146,6 +146,10 @@ def simulate(
         str | None, typer.Option(help="full | naive | no-kf | no-predictor.", show_default=False)
     ] = None,
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
+    engine: Annotated[
+        str | None,
+        typer.Option(help="numba | numpy | auto (numba when it imports).", show_default=False),
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
     rerun: RerunOpt = "off",
@@ -169,6 +173,7 @@ def simulate(
             "run.seed": seed,
             "algorithm.stages": stages,
             "simulate.mode": f'"{mode}"' if mode else None,
+            "simulate.engine": f'"{engine}"' if engine else None,
         },
     )
     params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
@@ -199,6 +204,7 @@ def simulate(
             seed=run_seed,
             mode=sim_mode,
             all_stages=all_stages,
+            engine=cfg.simulate.engine,
             progress=lambda k: bar.update(task, completed=k),
         )
     elapsed = time.perf_counter() - t0

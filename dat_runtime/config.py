@@ -247,6 +247,8 @@ class RuntimeConfig(_Model):
 class SimulateConfig(_Model):
     trials: int = Field(100, ge=1)
     mode: Mode = Mode.FULL
+    # numba: the compiled, fused step; numpy: array operations; auto: numba when it imports
+    engine: Literal["auto", "numba", "numpy"] = "auto"
 
 
 class Config(_Model):

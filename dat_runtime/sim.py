@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -28,7 +29,9 @@ from dat_runtime.core.kalman import kalman_step
 from dat_runtime.core.params import Mode, Params
 from dat_runtime.core.reference import ReferenceModel, input_table
 
-__all__ = ["SimResult", "simulate"]
+__all__ = ["Engine", "SimResult", "numba_available", "simulate"]
+
+Engine = Literal["auto", "numba", "numpy"]
 
 _CHUNK = 256  # steps of the input schedule tabulated at a time
 
@@ -106,6 +109,176 @@ class _DeliveredLaplacian:
         return sp.csr_matrix((data, indices, indptr), shape=self._shape)
 
 
+class _State:
+    """What every engine starts from: the per-row arrays of the configured initial conditions."""
+
+    def __init__(self, params: Params, trials: int, seed: int, mode: Mode) -> None:
+        n_agents = params.n_agents
+        self.trials, self.n_agents = trials, n_agents
+        self.use_kf = mode.uses_kalman
+        self.use_pred = mode.uses_predictor and params.tau > 0
+        trial_of = np.repeat(np.arange(trials), n_agents)
+        agent_of = np.tile(np.arange(n_agents), trials)
+
+        def per_row(a: NDArray[np.float64]) -> NDArray[np.float64]:
+            return np.tile(np.asarray(a, dtype=np.float64), (trials,) + (1,) * (np.ndim(a) - 1))
+
+        self.h, self.phi, self.psi = per_row(params.h), per_row(params.phi), per_row(params.psi)
+        self.x = per_row(params.x0)
+        self.x_hat1 = per_row(params.x_hat0)
+        self.r_hat, self.p_kf = per_row(params.r_hat0), per_row(params.p0)
+        self.r_pred1 = per_row(params.r_pred0)
+        self.ref = ReferenceModel(seed, trial_of, agent_of, per_row(params.r0), self.h, self.phi,
+                                  self.psi)  # fmt: skip
+
+
+class _NumpyEngine:
+    """The step in numpy array operations, one pass over the arrays each.
+
+    The draws are pure functions of the step (DESIGN §3), so a second thread prepares step m+1's
+    delivered links L̃(m+1) and noise while this one computes step m (numpy releases the GIL).
+    """
+
+    def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
+        self.params, self.st = params, st
+        self.line = DelayLine(params.tau, st.x.shape) if params.tau > 0 else None
+        self.laplacian = _DeliveredLaplacian(params, trials, seed)
+        self.x_out = np.empty_like(st.x)
+        self.u_new = np.empty_like(st.x)
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        self.upcoming = self.pool.submit(self._draws, 0)
+        self.r_out = None
+
+    def _draws(self, m: int) -> tuple[sp.csr_matrix, tuple[NDArray, NDArray]]:
+        return self.laplacian.at(m), self.st.ref.noise(m)
+
+    def reference(self, m: int, inputs: tuple[NDArray, NDArray, NDArray], r_seen: NDArray,
+                  r_used: NDArray) -> None:  # fmt: skip
+        """Measure, filter and predict the reference of step m.
+
+        ``inputs`` = (v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)); writes r(m) into ``r_seen`` and the
+        estimate used at m into ``r_used``.
+        """
+        st, p = self.st, self.params
+        v_prev, v_now, v_ahead = inputs
+        self.lap, self.noise = self.upcoming.result()
+        self.upcoming = self.pool.submit(self._draws, m + 1)
+        z = st.ref.measure(m, self.noise)
+        if not st.use_kf:
+            r_est = z / st.h
+        elif m >= 1:
+            st.r_hat, st.p_kf, _ = kalman_step(st.r_hat, st.p_kf, v_prev, z, st.phi, st.psi, st.h)
+            r_est = st.r_hat  # eq4-4
+        else:
+            r_est = st.r_hat  # r̂(0): the configured initial estimate
+        if st.use_pred:
+            st.r_pred1 = predict_reference(st.r_pred1, r_est, v_now, p.k_r)
+            self.r_out = st.r_pred1 + v_ahead  # eq4-3 for r̂(m+τ|m)
+        else:
+            self.r_out = r_est
+        r_seen[:] = st.ref.r
+        r_used[:] = r_est
+        st.ref.advance(m, v_now, self.noise)  # eq3-4, used from step m + 1 on
+
+    def consensus(self, m: int) -> None:
+        """Predict (eq4-2, eq4-3), decide (eq4-1) and move the plant to step m + 1 (eq4-5)."""
+        st, p, line = self.st, self.params, self.line
+        if st.use_pred:
+            predict_state(st.x_hat1, st.x, line.applied, p.k_x, out=st.x_hat1)  # eq4-2
+            np.add(st.x_hat1, line.ahead_sum, out=self.x_out)  # eq4-3: x̂(m+τ|m)
+        else:
+            np.copyto(self.x_out, st.x)
+        cons = self.lap @ self.x_out  # Σ_j θ_ij a_ij (x̂_i − x̂_j)
+        decide(self.x_out, self.r_out, cons, p.eps, p.alpha, out=self.u_new)
+        if line is None:
+            st.x += self.u_new
+        else:
+            st.x += line.applied  # eq4-5
+            line.push(self.u_new)
+
+    def close(self) -> None:
+        self.upcoming.cancel()
+        self.pool.shutdown()
+
+
+class _NumbaEngine:
+    """The same step in two compiled passes over the rows (:mod:`dat_runtime.kernel`): the
+    reference side, then the consensus side fused with the plant and the next step's predictor."""
+
+    def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
+        from dat_runtime import kernel
+
+        self.kernel, self.params, self.st = kernel, params, st
+        n_agents, edges = params.n_agents, params.edges
+        n_edges = len(edges)
+        e_idx = np.arange(n_edges)
+        receivers = np.concatenate([edges[:, 0], edges[:, 1]])
+        senders = np.concatenate([edges[:, 1], edges[:, 0]])
+        tt = np.arange(trials)[:, None]
+        # θ keys in the order of _DeliveredLaplacian (the same draws); entries sorted by receiver
+        if params.drop_model == "per-link":
+            keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
+            thresh = drops.threshold(params.drop_prob)
+            source, per_trial = np.concatenate([e_idx, e_idx]), n_edges
+        else:
+            keys = drops.link_keys(seed, tt, receivers[None, :], senders[None, :], "per-direction")
+            thresh = drops.threshold(np.concatenate([params.drop_prob] * 2))
+            source, per_trial = np.arange(2 * n_edges), 2 * n_edges
+        order = np.lexsort((senders, receivers))
+        receivers, senders, source = receivers[order], senders[order], source[order]
+        self.senders = (senders[None, :] + tt * n_agents).ravel()
+        self.theta_of = (source[None, :] + tt * per_trial).ravel()
+        counts = np.tile(np.bincount(receivers, minlength=n_agents), trials)
+        self.row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.keys = np.ascontiguousarray(keys.ravel())
+        self.thresh = np.tile(np.broadcast_to(thresh, (per_trial,)), trials).astype(np.int64)
+        self.theta = np.empty(self.keys.size, dtype=np.bool_)
+        self.links = (self.row_ptr, self.senders, self.theta_of)
+        self.noise_key, sd_v, sd_w = st.ref.noise_parameters()
+        self.model = (st.h, st.phi, st.psi, sd_v, sd_w)
+        self.r_out = np.empty(st.x.shape[0])
+        tau = params.tau
+        self.buf = np.zeros((max(tau, 1), *st.x.shape))  # the delay line, u(m) in slot head
+        self.ahead = np.zeros(st.x.shape)
+        self.head = 0 if tau > 0 else -1
+        self.x_cur = np.empty_like(st.x)
+        self.x_next = np.empty_like(st.x)
+        if st.use_pred:  # step 0's predictions; later steps' come out of the fused pass
+            kernel.predict_rows(st.x, st.x_hat1, self.buf[0], self.ahead, params.k_x, self.x_cur)
+        else:
+            np.copyto(self.x_cur, st.x)
+
+    def reference(self, m: int, inputs: tuple[NDArray, NDArray, NDArray], r_seen: NDArray,
+                  r_used: NDArray) -> None:  # fmt: skip
+        """Keep step m's inputs and outputs: the compiled pass does the reference side per row."""
+        self.inputs, self.seen = inputs, (r_seen, r_used, self.r_out)
+
+    def consensus(self, m: int) -> None:
+        p, st = self.params, self.st
+        self.kernel.delivered(self.keys, self.thresh, m, self.theta)
+        self.kernel.step_rows(
+            m, self.links, self.theta, (p.eps, p.alpha, p.k_x, p.k_r), (st.use_kf, st.use_pred),
+            self.noise_key, self.model, (st.ref.r, st.r_hat, st.p_kf, st.r_pred1), self.inputs,
+            self.seen, (st.x, st.x_hat1, self.buf, self.ahead,
+            self.head), self.x_cur, self.x_next,
+        )  # fmt: skip
+        self.x_cur, self.x_next = self.x_next, self.x_cur
+        if self.head >= 0:
+            self.head = (self.head + 1) % len(self.buf)
+
+    def close(self) -> None:
+        pass
+
+
+def numba_available() -> bool:
+    """True when the compiled engine can be used (numba imports)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def simulate(
     params: Params,
     *,
@@ -115,90 +288,54 @@ def simulate(
     mode: Mode = Mode.FULL,
     record: bool = True,
     all_stages: bool = False,
+    engine: Engine = "auto",
     progress: Callable[[int], None] | None = None,
 ) -> SimResult:
-    """Run M = ``trials`` Monte Carlo trials of the algorithm for T = ``steps`` steps."""
+    """Run M = ``trials`` Monte Carlo trials of the algorithm for T = ``steps`` steps.
+
+    ``engine``: ``numba`` (compiled, fused passes over the rows), ``numpy`` (array operations) or
+    ``auto`` (numba when it imports).  Both compute the same equations in the same order, with the
+    same counter-based draws; they agree to rounding.
+    """
+    if engine == "auto":
+        engine = "numba" if numba_available() else "numpy"
+    if engine not in ("numba", "numpy"):
+        raise ValueError(f"unknown engine {engine!r} (numba, numpy or auto)")
     n_agents, n, tau = params.n_agents, params.stages, params.tau
     rows = trials * n_agents
-    trial_of = np.repeat(np.arange(trials), n_agents)
-    agent_of = np.tile(np.arange(n_agents), trials)
-
-    def per_row(a: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.tile(np.asarray(a, dtype=np.float64), (trials,) + (1,) * (np.ndim(a) - 1))
-
-    h, phi, psi = per_row(params.h), per_row(params.phi), per_row(params.psi)
-    x = per_row(params.x0)
-    x_hat1 = per_row(params.x_hat0)
-    r_hat, p_kf = per_row(params.r_hat0), per_row(params.p0)
-    r_pred1 = per_row(params.r_pred0)
-    line = DelayLine(tau, (rows, n)) if tau > 0 else None
-    ref = ReferenceModel(seed, trial_of, agent_of, per_row(params.r0), h, phi, psi)
-    laplacian = _DeliveredLaplacian(params, trials, seed)
-    use_kf, use_pred = mode.uses_kalman, mode.uses_predictor and tau > 0
+    st = _State(params, trials, seed, mode)
+    eng = (_NumbaEngine if engine == "numba" else _NumpyEngine)(params, trials, seed, st)
 
     rec_x = np.empty((steps, rows)) if record else None
     rec_r = np.empty((steps, rows)) if record else None
     rec_rh = np.empty((steps, rows)) if record else None
     rec_st = np.empty((steps, rows, n)) if record and all_stages else None
+    r_seen, r_used = np.empty(rows), np.empty(rows)  # when not recorded
 
-    x_out = np.empty_like(x)
-    u_new = np.empty_like(x)
     report_every = max(1, steps // 100)
     v_tab = np.zeros((0, n_agents))
     k_tab = 0
-
-    def draws(m: int) -> tuple[sp.csr_matrix, tuple[NDArray, NDArray]]:
-        return laplacian.at(m), ref.noise(m)
-
-    # The draws are pure functions of the step (DESIGN §3), so a second thread prepares step m+1's
-    # delivered links and noise while this one computes step m (numpy releases the GIL).
-    pool = ThreadPoolExecutor(max_workers=1)
-    upcoming = pool.submit(draws, 0)
-    for m in range(steps):
-        lap, noise = upcoming.result()
-        if m + 1 < steps:
-            upcoming = pool.submit(draws, m + 1)
-        if m + tau >= k_tab + len(v_tab):  # tabulate v(k) for k in [m − 1, m + CHUNK + τ)
-            k_tab = max(m - 1, 0)
-            v_tab = input_table(list(params.inputs), k_tab, m + _CHUNK + tau + 1)
-
-        def v(k: int, tab: NDArray[np.float64] = v_tab, k0: int = k_tab) -> NDArray[np.float64]:
-            return np.tile(tab[k - k0], trials)
-
-        z = ref.measure(m, noise)
-        if not use_kf:
-            r_est = z / h
-        elif m >= 1:
-            r_hat, p_kf, _ = kalman_step(r_hat, p_kf, v(m - 1), z, phi, psi, h)  # eq4-4
-            r_est = r_hat
-        else:
-            r_est = r_hat  # r̂(0): the configured initial estimate
-        if use_pred:
-            r_pred1 = predict_reference(r_pred1, r_est, v(m), params.k_r)
-            ahead_v = v_tab[m + 1 - k_tab : m + tau - k_tab].sum(axis=0)
-            r_out = r_pred1 + np.tile(ahead_v, trials)  # eq4-3 for r̂(m+τ|m)
-            predict_state(x_hat1, x, line.applied, params.k_x, out=x_hat1)  # eq4-2
-            np.add(x_hat1, line.ahead_sum, out=x_out)  # eq4-3: x̂(m+τ|m)
-        else:
-            r_out = r_est
-            np.copyto(x_out, x)
-        if record:
-            rec_x[m] = x[:, -1]
-            rec_r[m] = ref.r
-            rec_rh[m] = r_est
-            if rec_st is not None:
-                rec_st[m] = x
-        cons = lap @ x_out  # Σ_j θ_ij a_ij (x̂_i − x̂_j)
-        decide(x_out, r_out, cons, params.eps, params.alpha, out=u_new)  # eq4-1
-        if line is None:
-            x += u_new
-        else:
-            x += line.applied  # eq4-5
-            line.push(u_new)
-        ref.advance(m, v(m), noise)
-        if progress is not None and (m + 1) % report_every == 0:
-            progress(m + 1)
-    pool.shutdown()
+    per_row = engine == "numpy"  # the compiled kernel reads inputs per agent (row mod N)
+    try:
+        for m in range(steps):
+            if m + tau >= k_tab + len(v_tab):  # tabulate v(k) for k in [m − 1, m + CHUNK + τ)
+                k_tab = max(m - 1, 0)
+                v_tab = input_table(list(params.inputs), k_tab, m + _CHUNK + tau + 1)
+            v_prev, v_now = v_tab[max(m - 1, 0) - k_tab], v_tab[m - k_tab]
+            v_ahead = v_tab[m + 1 - k_tab : m + tau - k_tab].sum(axis=0)  # Σ_{l=1}^{τ−1} v(m+l)
+            if per_row:
+                v_prev, v_now, v_ahead = (np.tile(a, trials) for a in (v_prev, v_now, v_ahead))
+            if record:
+                rec_x[m] = st.x[:, -1]
+                if rec_st is not None:
+                    rec_st[m] = st.x
+            eng.reference(m, (v_prev, v_now, v_ahead), rec_r[m] if record else r_seen,
+                          rec_rh[m] if record else r_used)  # fmt: skip
+            eng.consensus(m)
+            if progress is not None and (m + 1) % report_every == 0:
+                progress(m + 1)
+    finally:
+        eng.close()
 
     def shaped(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
         return None if a is None else a.reshape(steps, trials, n_agents, *a.shape[2:])
@@ -208,5 +345,5 @@ def simulate(
         r=shaped(rec_r),
         r_hat=shaped(rec_rh),
         stages=shaped(rec_st),
-        final_x=x.reshape(trials, n_agents, n),
+        final_x=st.x.reshape(trials, n_agents, n),
     )

@@ -119,6 +119,20 @@ def test_simulate_modes_and_default_out_dir(tmp_path: Path) -> None:
     assert json.loads((run_dir / "summary.json").read_text())["mode"] == "naive"
 
 
+def test_simulate_engines_write_the_same_trace(tmp_path: Path) -> None:
+    traces = {}
+    for engine in ("numba", "numpy"):
+        out = cli("simulate", "--trials", "2", "--steps", "40", "--engine", engine,
+                  "--out", str(tmp_path / engine))  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        summary = json.loads((tmp_path / engine / "summary.json").read_text())
+        assert summary["config"]["simulate"]["engine"] == engine
+        traces[engine] = pq.read_table(tmp_path / engine / "trace.parquet")
+    for column in ("x", "r", "r_hat"):
+        a, b = (t.column(column).to_numpy() for t in traces.values())
+        assert a.shape == (2 * 40 * 4,) and np.abs(a - b).max() <= 1e-12
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -131,6 +145,7 @@ def test_simulate_modes_and_default_out_dir(tmp_path: Path) -> None:
             "error: algorithm.epsilon = 0.7 is outside",
         ),
         (["simulate", "--mode", "turbo"], "error: simulate.mode: Input should be"),
+        (["simulate", "--engine", "gpu"], "error: simulate.engine: Input should be"),
         (["simulate", "/nonexistent.toml"], "error: /nonexistent.toml: no such file"),
         (
             ["theory", "--set", "graph.agents=1"],

@@ -13,14 +13,15 @@ from dat_runtime.sim import simulate
 from .conftest import EXACT, paper
 
 
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
 @pytest.mark.parametrize("model", ["per-link", "per-direction"])
 @pytest.mark.parametrize("mode", [Mode.FULL, Mode.NO_KF])
-def test_simulator_equals_per_agent_core(model: str, mode: Mode) -> None:
+def test_simulator_equals_per_agent_core(model: str, mode: Mode, engine: str) -> None:
     """Same seed, same trace: filterpy agents with per-receiver θ vs the batched simulator."""
     params = paper(f"network.drop_model='{model}'", "init.x=[0.5, -1, 2, 0]", "init.r_pred=1.0")
     ref = run_network(params, 300, seed=42, mode=mode, all_stages=True)
     # trial 0 of a multi-trial batch is the same run
-    sim = simulate(params, trials=3, steps=300, seed=42, mode=mode, all_stages=True)
+    sim = simulate(params, trials=3, steps=300, seed=42, mode=mode, all_stages=True, engine=engine)
     np.testing.assert_allclose(sim.stages[:, 0], ref.stages, atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.x[:, 0], ref.x, atol=1e-9, rtol=0)
     np.testing.assert_allclose(sim.r[:, 0], ref.r, atol=1e-12, rtol=0)
@@ -29,16 +30,45 @@ def test_simulator_equals_per_agent_core(model: str, mode: Mode) -> None:
     assert np.abs(sim.x[:, 1] - sim.x[:, 0]).max() > 1e-3
 
 
-def test_simulator_equals_core_with_tau_zero_and_piecewise_inputs() -> None:
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+@pytest.mark.parametrize("tau", [0, 1])
+def test_simulator_equals_core_with_short_delays_and_inputs(tau: int, engine: str) -> None:
     params = paper(
-        "algorithm.tau=0",
+        f"algorithm.tau={tau}",
         "graph={kind='ring', agents=6}",
         "reference.initial=[1,2,3,4,5,6]",
         "reference.input={kind='piecewise', segments=[{start=3, stop=40, value=0.1}]}",
     )
     ref = run_network(params, 120, seed=5)
-    sim = simulate(params, trials=1, steps=120, seed=5)
+    sim = simulate(params, trials=1, steps=120, seed=5, engine=engine)
     np.testing.assert_allclose(sim.x[:, 0], ref.x, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+@pytest.mark.parametrize("model", ["per-link", "per-direction"])
+def test_compiled_and_numpy_engines_agree_on_a_random_graph(mode: Mode, model: str) -> None:
+    """Two independent implementations of the step: every record, every trial, to rounding.
+
+    An Erdős–Rényi graph, an input window and 5
+    trials, so rows of different trials and agents of different degrees meet in one batch.  The
+    divergent modes (naive, no-predictor with τ = 5) are compared relative to their size.
+    """
+    params = paper(
+        "graph={kind='erdos-renyi', agents=30, prob=0.2, seed=3}",
+        "reference.initial={kind='uniform', low=0.0, high=10.0, seed=1}",
+        f"network.drop_model='{model}'",
+        "algorithm.epsilon=0.05",
+        "reference.input={kind='piecewise', segments=[{start=2, stop=30, value=0.2}]}",
+        "algorithm.allow_inadmissible=true",
+    )
+    runs = [
+        simulate(params, trials=5, steps=150, seed=9, mode=mode, all_stages=True, engine=e)
+        for e in ("numba", "numpy")
+    ]
+    for name in ("stages", "x", "r", "r_hat"):
+        a, b = (getattr(run, name) for run in runs)
+        scale = max(1.0, float(np.abs(b).max()))
+        assert np.abs(a - b).max() <= 1e-12 * scale, name
 
 
 def test_no_drops_no_noise_converges_to_lemma4_to_1e_9() -> None:

@@ -101,6 +101,10 @@ class ReferenceModel:
         self._key = rng.stream_key(seed, trial, rng.Channel.NOISE, agent)
         self._one = int(self._key[0]) if self._key.size == 1 else None  # one agent: scalar draws
 
+    def noise_parameters(self) -> tuple[NDArray[np.uint64], NDArray, NDArray]:
+        """(stream keys, √ψ, √φ) of every row: what :meth:`noise` draws from (a compiled copy)."""
+        return self._key, self._sd_v, self._sd_w
+
     def noise(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(ϑ(k), w(k)), ϑ(k) ~ N(0, ψ) and w(k) ~ N(0, φ) independent: a pure function of k."""
         if self._one is not None:
