@@ -8,6 +8,9 @@
     M = 1;
 (c) the same case run by the per-agent core (filterpy, one AgentCore per agent) and by the simulator
     in the same process, and their ratio.
+
+(a) and (b) run both engines, compiled (numba, the default) and numpy, side by side; each figure is
+the best of a few runs after a warm-up run (which compiles, or loads the compiled cache).
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ import argparse
 import time
 from pathlib import Path
 
+import numba
+
 from dat_runtime import config
 from dat_runtime.core.network import run_network
 from dat_runtime.sim import simulate
@@ -23,14 +28,26 @@ from dat_runtime.sim import simulate
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def rate(params, trials: int, steps: int, repeat: int = 1) -> tuple[float, float]:
+def rate(params, trials: int, steps: int, engine: str, repeat: int) -> tuple[float, float]:
     """(best agent·stage·steps per second, seconds of the best run) over ``repeat`` runs."""
+    simulate(params, trials=trials, steps=2, seed=0, record=False, engine=engine)  # warm-up
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
-        simulate(params, trials=trials, steps=steps, seed=0, record=False)
+        simulate(params, trials=trials, steps=steps, seed=0, record=False, engine=engine)
         best = min(best, time.perf_counter() - t0)
     return params.n_agents * params.stages * trials * steps / best, best
+
+
+def both(label: str, params, trials: int, steps: int, repeat: int) -> float:
+    """Print both engines' rates for one case; return the compiled engine's."""
+    r_nb, t_nb = rate(params, trials, steps, "numba", repeat)
+    r_np, t_np = rate(params, trials, steps, "numpy", repeat)
+    print(
+        f"{label}: numba {r_nb:.3g} agent·stage·steps/s ({t_nb:.2f} s), "
+        f"numpy {r_np:.3g} ({t_np:.2f} s); numba/numpy {r_nb / r_np:.2f}×"
+    )
+    return r_nb
 
 
 def main() -> None:
@@ -38,23 +55,25 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke test)")
     args = ap.parse_args()
     scale = 10 if args.quick else 1
+    repeat = 1 if args.quick else 3
+    print(f"numba {numba.__version__}, {numba.get_num_threads()} threads")
 
     paper = config.resolve(config.load(None, ["algorithm.stages=100"]))
-    r_a, t_a = rate(paper, 1000 // scale, 1000 // scale)
-    print(
-        f"(a) paper example, n=100, M={1000 // scale}, T={1000 // scale}: "
-        f"{r_a:.3g} agent·stage·steps/s ({t_a:.2f} s)"
-    )
+    m, t = 1000 // scale, 1000 // scale
+    both(f"(a) paper example, n=100, M={m}, T={t}", paper, m, t, repeat)
 
     t0 = time.perf_counter()
     geo = config.resolve(config.load(ROOT / "configs" / "geometric_10k.toml"))
     t_build = time.perf_counter() - t0
-    r_b, t_b = rate(geo, 1, 1000 // scale, repeat=1 if args.quick else 3)
-    print(
-        f"(b) geometric graph, N={geo.n_agents}, |E|={len(geo.edges)}, n=10, T={1000 // scale}: "
-        f"{r_b:.3g} agent·stage·steps/s ({t_b:.2f} s; graph built in {t_build:.2f} s); "
-        f"target 1e8: {'met' if r_b >= 1e8 else 'NOT met'} ({r_b / 1e8:.2f}×)"
+    r_b = both(
+        f"(b) geometric graph, N={geo.n_agents}, |E|={len(geo.edges)}, n=10, T={1000 // scale} "
+        f"(graph built in {t_build:.2f} s)",
+        geo,
+        1,
+        1000 // scale,
+        repeat,
     )
+    print(f"    target for (b) 1e8: {'met' if r_b >= 1e8 else 'NOT met'} ({r_b / 1e8:.2f}×)")
 
     common = config.resolve(config.load(None))  # paper example, n = 10
     steps = 300 // scale
