@@ -292,7 +292,12 @@ ZenohConfigOpt = Annotated[
     ),
 ]
 ZenohModeOpt = Annotated[
-    str, typer.Option("--zenoh-mode", help="peer (default) or client (connect to a router).")
+    str | None,
+    typer.Option(
+        "--zenoh-mode",
+        help="peer or client (connect to a router); default: the --zenoh-config file's, else peer.",
+        show_default=False,
+    ),
 ]
 AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
 
@@ -300,6 +305,10 @@ AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
 def _network(connect, listen, zenoh_config, zenoh_mode):
     from dat_runtime.runtime.process import Network
 
+    if zenoh_mode is None:
+        from dat_runtime.security import config_mode
+
+        zenoh_mode = (config_mode(zenoh_config) if zenoh_config else None) or "peer"
     if zenoh_mode not in ("peer", "client"):
         raise DatError(f"--zenoh-mode {zenoh_mode!r}: expected peer or client")
     return Network(
@@ -344,7 +353,7 @@ def agent(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
-    zenoh_mode: ZenohModeOpt = "peer",
+    zenoh_mode: ZenohModeOpt = None,
     sets: SetOpt = None,
     allow_inadmissible: AllowOpt = False,
     announce: AnnounceOpt = False,
@@ -393,7 +402,7 @@ def monitor(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
-    zenoh_mode: ZenohModeOpt = "peer",
+    zenoh_mode: ZenohModeOpt = None,
     sets: SetOpt = None,
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
@@ -450,7 +459,8 @@ def router(
     router_main(
         Network(
             mode="router",
-            listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
+            # a config file brings its own endpoints
+            listen=tuple(listen or (() if zenoh_config else ("tcp/127.0.0.1:7447",))),
             connect=tuple(connect or ()),
             config_file=str(zenoh_config) if zenoh_config else None,
         ),
@@ -478,6 +488,15 @@ def run(
         typer.Option(
             "--connect",
             help="Further endpoint every process connects to (repeatable).",
+            show_default=False,
+        ),
+    ] = None,
+    security_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--security-dir",
+            help="Secured run: every process a client of the router of this `security init` "
+            "directory, each with its own certificate.",
             show_default=False,
         ),
     ] = None,
@@ -514,7 +533,15 @@ def run(
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     try:
-        res = launch(cfg, params, out, all_stages=all_stages, connect=connect, rerun=rerun)
+        res = launch(
+            cfg,
+            params,
+            out,
+            all_stages=all_stages,
+            connect=connect,
+            rerun=rerun,
+            security_dir=security_dir,
+        )
     except Stopped as why:
         err_console.print(
             f"stopped ({why}); every agent and the monitor were shut down",
@@ -537,6 +564,72 @@ def run(
         f"network: injected drops {sum(net['injected_drops'])}, lost {sum(net['lost'])}, "
         f"late {sum(net['late'])}, invalid {sum(net['invalid'])}; "
         f"missing telemetry {summary['network']['missing_telemetry']}",
+        markup=False,
+        highlight=False,
+    )
+
+
+security_app = typer.Typer(
+    no_args_is_help=True, help="Certificates and Zenoh configs for a secured deployment."
+)
+app.add_typer(security_app, name="security")
+
+
+@security_app.command("init")
+def security_init(
+    agents: Annotated[int, typer.Option("--agents", help="Number of agents N.")] = ...,
+    out: Annotated[Path, typer.Option("--out", help="Directory to write into.")] = ...,
+    hosts: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--hosts",
+            help="Further host name or IP in every certificate (repeatable; localhost and "
+            "127.0.0.1 always are).",
+            show_default=False,
+        ),
+    ] = None,
+    router: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--router",
+            help="Endpoint the monitor and agents connect to (repeatable) "
+            "[default: tls/127.0.0.1:7447].",
+            show_default=False,
+        ),
+    ] = None,
+    router_listen: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--router-listen",
+            help="Endpoint the router listens on (repeatable) [default: the --router ones].",
+            show_default=False,
+        ),
+    ] = None,
+    run_name: Annotated[
+        str, typer.Option("--run", help="Restrict the policy to this run name (*: any run).")
+    ] = "*",
+    days: Annotated[int, typer.Option(help="Validity of the certificates in days.")] = 365,
+    overwrite: Annotated[bool, typer.Option(help="Replace a CA already in --out.")] = False,
+) -> None:
+    """A CA, a certificate per agent, the monitor and the router, and their Zenoh configs:
+    mTLS, and an access-control policy under which agent i publishes only on its own keys."""
+    from dat_runtime import security
+
+    written = security.init(
+        out,
+        agents,
+        hosts=hosts or (),
+        router=router or (),
+        router_listen=router_listen or (),
+        run=run_name,
+        days=days,
+        overwrite=overwrite,
+    )
+    out_console.print(
+        f"wrote {len(written)} files to {out.resolve()}/: start the router with "
+        f"`dat-runtime router --zenoh-config {out}/router.json5`, then "
+        f"`dat-runtime run --security-dir {out}` (or each process with its own "
+        f"--zenoh-config); keep ca-key.pem offline",
         markup=False,
         highlight=False,
     )

@@ -117,15 +117,25 @@ def launch(
     connect: list[str] | None = None,
     rerun: str = "off",
     extra_env: dict[str, str] | None = None,
+    security_dir: Path | None = None,
 ) -> Launch:
     """Run the whole thing; returns when the monitor has written the results.
 
     ``connect``: further endpoints every process connects to (a router, a sensor gateway).
+    ``security_dir``: a ``dat-runtime security init`` directory; every process is then a client
+    of its router (no direct links) with its own config and certificate, and ``connect``
+    replaces the router endpoints the configs name.
     """
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
     n_agents = params.n_agents
+    layout = None
+    if security_dir is not None:
+        from dat_runtime.security import Layout
+
+        layout = Layout(Path(security_dir).resolve())
+        layout.check(n_agents)
     ports = free_tcp_ports(n_agents + 1)
     monitor_ep = loopback(ports[0])
     agent_ep = [loopback(p) for p in ports[1:]]
@@ -136,7 +146,16 @@ def launch(
     t0 = time.monotonic()
     try:
         extra = [arg for ep in connect or () for arg in ("--connect", ep)]
-        monitor_args = ["monitor", str(run_cfg), "--listen", monitor_ep, "--out", str(out)]
+        monitor_args = ["monitor", str(run_cfg), "--out", str(out)]
+        if layout is None:
+            monitor_args += ["--listen", monitor_ep]
+        else:
+            monitor_args += [
+                "--zenoh-config",
+                str(layout.monitor_config()),
+                "--zenoh-mode",
+                "client",
+            ]
         monitor_args += ["--announce", "--overwrite", *extra]
         if all_stages:
             monitor_args.append("--all-stages")
@@ -147,11 +166,15 @@ def launch(
         _wait_ready([monitor], ready_timeout)
         agents = []
         for i in range(n_agents):
-            args = ["agent", str(run_cfg), "--id", str(i), "--listen", agent_ep[i]]
+            args = ["agent", str(run_cfg), "--id", str(i)]
             args += ["--announce", "--wait-go", "--expect-monitor", *extra]
-            # a direct peer link to the monitor and to every neighbour j < i
-            for ep in [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]:
-                args += ["--connect", ep]
+            if layout is not None:
+                args += ["--zenoh-config", str(layout.agent_config(i)), "--zenoh-mode", "client"]
+            else:
+                args += ["--listen", agent_ep[i]]
+                # a direct peer link to the monitor and to every neighbour j < i
+                for ep in [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]:
+                    args += ["--connect", ep]
             agents.append(_spawn(f"agent {i}", args, env))
         children.extend(agents)
         _wait_ready(agents, ready_timeout)

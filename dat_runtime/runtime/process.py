@@ -90,6 +90,13 @@ class Network:
         )
 
 
+def _open(config: zenoh.Config, who: str) -> zenoh.Session:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as e:  # e.g. no router reachable, or a TLS handshake refused
+        raise TransportError(f"{who}: opening the Zenoh session failed: {e}") from None
+
+
 def _say(text: str) -> None:
     sys.stderr.write(text + "\n")
     sys.stderr.flush()
@@ -224,7 +231,7 @@ def monitor_main(
     asm = TraceAssembler(params, steps)
     run_id = codec.run_id(rt.run)
     feed: _DashboardFeed | None = None
-    session = zenoh.open(net.zenoh_config(rt.lease_ms))
+    session = _open(net.zenoh_config(rt.lease_ms), "monitor")
     stopped = False
     try:
         if dashboard is not None:
@@ -381,16 +388,15 @@ def _take_telemetry(
 
 def router_main(net: Network, *, announce: bool = False) -> None:
     """A Zenoh router in this process, until SIGTERM or SIGINT."""
-    session = zenoh.open(
-        make_config(
-            mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
-        )
+    config = make_config(
+        mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
     )
+    session = _open(config, "router")
     try:
         try:
             if announce:
                 _announce("READY")
-            _say(f"router listening on {', '.join(net.listen) or 'the default endpoints'}")
+            _say(f"router listening on {config.get_json('listen/endpoints')}")
             while True:
                 time.sleep(3600)
         except Stopped:

@@ -1,0 +1,318 @@
+"""``dat-runtime security init``: mTLS and the router's access-control policy, on real sessions.
+
+A router started from the generated ``router.json5`` listens on ``tls/127.0.0.1:<free port>``;
+clients use the generated per-process configs.  Checked: a client without a certificate of the
+run's CA cannot connect; agent 2's certificate cannot publish on (or declare the liveliness token
+of) agent 3's keys, also during a lockstep run; a secured run's trace equals the simulator's.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import signal
+import stat
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+
+from dat_runtime import security
+from dat_runtime.sim import simulate
+from dat_runtime.transport import codec, keys
+from dat_runtime.transport.zenoh_transport import free_tcp_ports, make_config
+
+from .conftest import paper
+from .test_run import cli, start
+
+
+def _json5(path: Path) -> dict:
+    """A config written by ``security init`` (JSON after one ``//`` comment line)."""
+    return json.loads("".join(ln for ln in path.read_text().splitlines(True) if ln[:2] != "//"))
+
+
+def _write(path: Path, body: dict) -> Path:
+    path.write_text(json.dumps(body))
+    return path
+
+
+@pytest.fixture
+def secured(tmp_path: Path) -> Iterator[tuple[security.Layout, str]]:
+    """A `security init` dir for 4 agents and its router, running: (layout, endpoint)."""
+    (port,) = free_tcp_ports(1)
+    endpoint = f"tls/127.0.0.1:{port}"
+    layout = security.Layout(tmp_path / "pki")
+    security.init(layout.root, 4, router=[endpoint])
+    router = start("router", "--zenoh-config", str(layout.router_config()), "--announce")
+    try:
+        assert router.stdout.readline().strip() == "READY", router.stderr.read()
+        yield layout, endpoint
+        assert router.poll() is None, "the router died"
+    finally:
+        if router.poll() is None:
+            router.send_signal(signal.SIGTERM)
+            try:
+                router.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                router.kill()
+                router.wait()
+
+
+def _open(config_file: Path, *, retry: bool = False) -> zenoh.Session:
+    """A client session from a config file; without ``retry`` it fails at once (ZError) when no
+    link to the router can be opened."""
+    return zenoh.open(
+        make_config(
+            mode="client", config_file=config_file, connect_retry=retry, connect_timeout_ms=3000
+        )
+    )
+
+
+def _refused(config_file: Path) -> bool:
+    """True if a client with this config cannot open a link to the router."""
+    try:
+        session = _open(config_file)
+    except zenoh.ZError as e:
+        return "Unable to connect" in str(e)
+    session.close()
+    return False
+
+
+def test_init_writes_a_ca_certificates_private_keys_and_configs(tmp_path: Path) -> None:
+    out = tmp_path / "pki"
+    res = cli(
+        "security",
+        "init",
+        "--agents",
+        "3",
+        "--out",
+        str(out),
+        "--hosts",
+        "10.1.2.3",
+        "--hosts",
+        "node-a.example",
+        "--router",
+        "tls/10.9.9.9:7447",
+        "--days",
+        "30",
+    )
+    assert res.returncode == 0, res.stderr
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    names = ["router", "monitor", "agent-0", "agent-1", "agent-2"]
+    for name in [*names, "ca"]:
+        mode = stat.S_IMODE((out / f"{name}-key.pem").stat().st_mode)
+        assert mode == 0o600, (name, oct(mode))
+    now = dt.datetime.now(dt.UTC)
+    for name in names:
+        cert = x509.load_pem_x509_certificate((out / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)  # raises unless signed by this CA
+        cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+        assert cn == name
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        ips = {str(ip) for ip in san.get_values_for_type(x509.IPAddress)}
+        dns = set(san.get_values_for_type(x509.DNSName))
+        assert {"127.0.0.1", "::1", "10.1.2.3"} <= ips and {"localhost", "node-a.example"} <= dns
+        assert ("10.9.9.9" in ips) == (name == "router")  # the router's own address
+        days = (cert.not_valid_after_utc - now).total_seconds() / 86400
+        assert 29.9 < days <= 30.0
+        assert cert.not_valid_before_utc <= now
+    for name in names:  # every config is accepted by Zenoh
+        zenoh.Config.from_file(str(out / f"{name}.json5"))
+    agent = _json5(out / "agent-1.json5")
+    assert agent["mode"] == "client" and agent["connect"]["endpoints"] == ["tls/10.9.9.9:7447"]
+    tls = agent["transport"]["link"]["tls"]
+    assert tls["enable_mtls"] and tls["connect_certificate"] == str(out.resolve() / "agent-1.pem")
+    acl = _json5(out / "router.json5")["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert [s["cert_common_names"] for s in acl["subjects"]] == [[n] for n in names[1:]]
+    # an existing CA is kept unless --overwrite; bad input is refused before anything is written
+    before = (out / "ca.pem").read_bytes()
+    res = cli("security", "init", "--agents", "3", "--out", str(out))
+    assert res.returncode == 2 and "already holds a CA" in res.stderr
+    assert (out / "ca.pem").read_bytes() == before
+    bad = tmp_path / "bad"
+    res = cli("security", "init", "--agents", "2", "--out", str(bad), "--hosts", "a b")
+    assert res.returncode == 2 and "--hosts 'a b'" in res.stderr and not bad.exists()
+    res = cli("security", "init", "--agents", "2", "--out", str(bad), "--router", "tcp/h:1")
+    assert res.returncode == 2 and "expected tls/HOST:PORT" in res.stderr and not bad.exists()
+
+
+def test_a_client_without_a_valid_certificate_cannot_connect(
+    secured: tuple[security.Layout, str], tmp_path: Path
+) -> None:
+    layout, endpoint = secured
+    good = layout.agent_config(0)
+    with _open(good) as s:  # the control: the same settings with the agent's own certificate
+        assert s.info.routers_zid()
+
+    body = _json5(good)
+    tls = body["transport"]["link"]["tls"]
+    no_cert = {k: v for k, v in tls.items() if not k.startswith("connect_")}
+    other = security.Layout(tmp_path / "other")  # another CA's certificate, same common name
+    security.init(other.root, 4, router=[endpoint])
+    forged = tls | {
+        "connect_certificate": str(other.cert("agent-0")),
+        "connect_private_key": str(other.key("agent-0")),
+    }
+
+    def with_tls(t: dict) -> dict:
+        return body | {"transport": {"link": {"protocols": ["tls"], "tls": t}}}
+
+    cases = {
+        "no certificate": with_tls(no_cert),
+        "no certificate, no mTLS": with_tls(no_cert | {"enable_mtls": False}),
+        "another CA's certificate": with_tls(forged),
+        "plain TCP to the TLS port": body
+        | {
+            "connect": {"endpoints": [endpoint.replace("tls/", "tcp/")]},
+            "transport": {"link": {"protocols": ["tcp"]}},
+        },
+    }
+    refused = {
+        what: _refused(_write(tmp_path / f"case{i}.json5", cfg))
+        for i, (what, cfg) in enumerate(cases.items())
+    }
+    assert all(refused.values()), refused
+    with _open(good) as s:  # the router still serves valid clients
+        assert s.info.routers_zid()
+
+
+def test_an_agents_certificate_publishes_only_on_its_own_keys(
+    secured: tuple[security.Layout, str],
+) -> None:
+    layout, _ = secured
+    run = "acl"
+    heard: list[tuple[str, bytes]] = []
+    tokens: list[str] = []
+    tel: list[str] = []
+    with (
+        _open(layout.agent_config(3), retry=True) as a3,
+        _open(layout.monitor_config(), retry=True) as mon,
+        _open(layout.agent_config(2), retry=True) as a2,
+    ):
+        subs = [
+            a3.declare_subscriber(
+                keys.all_predicted(run),
+                lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())),
+            ),
+            a3.liveliness().declare_subscriber(
+                keys.all_alive(run), lambda s: tokens.append(str(s.key_expr)), history=True
+            ),
+            mon.declare_subscriber(keys.all_telemetry(run), lambda s: tel.append(str(s.key_expr))),
+        ]
+        own = a2.declare_publisher(keys.predicted(run, 2))
+        end = time.monotonic() + 20
+        while not own.matching_status.matching and time.monotonic() < end:
+            time.sleep(0.01)
+        assert own.matching_status.matching
+        token_2 = a2.liveliness().declare_token(keys.alive(run, 2))
+        token_3 = a2.liveliness().declare_token(keys.alive(run, 3))
+        for k in range(50):
+            own.put(b"own %d" % k)
+            a2.put(keys.predicted(run, 3), b"spoofed %d" % k)
+            a2.put(keys.telemetry(run, 2), b"t")
+            a2.put(keys.telemetry(run, 3), b"t")
+            a2.put(keys.measurement(run, 3), b"m")
+        end = time.monotonic() + 10
+        while (len(heard) < 50 or len(tel) < 50) and time.monotonic() < end:
+            time.sleep(0.01)
+        time.sleep(0.3)  # anything the router let through would be in by now
+        for obj in (token_2, token_3, own, *subs):
+            obj.undeclare()
+    assert heard == [(keys.predicted(run, 2), b"own %d" % k) for k in range(50)]
+    assert tel == [keys.telemetry(run, 2)] * 50
+    assert tokens == [keys.alive(run, 2)]
+
+
+def _secured_run(layout: security.Layout, out: Path, run: str, steps: int, seed: int):
+    return cli(
+        "run",
+        "--security-dir",
+        str(layout.root),
+        "--steps",
+        str(steps),
+        "--seed",
+        str(seed),
+        "--set",
+        f"runtime.run='{run}'",
+        "--out",
+        str(out),
+    )
+
+
+def _x(out: Path, steps: int) -> np.ndarray:
+    return pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
+
+
+def test_a_secured_run_equals_the_plain_run(
+    secured: tuple[security.Layout, str], tmp_path: Path
+) -> None:
+    layout, _ = secured
+    steps, seed = 300, 17
+    out = tmp_path / "secured"
+    res = _secured_run(layout, out, "secured", steps, seed)
+    assert res.returncode == 0, res.stderr
+    sim = simulate(paper(), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(_x(out, steps), sim.x[:, 0], atol=1e-9, rtol=0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+    net = summary["network"]["per_agent"]
+    assert sum(net["lost"]) == 0 and sum(net["invalid"]) == 0 and sum(net["injected_drops"]) > 0
+
+
+def test_agent_2s_certificate_cannot_inject_agent_3s_predictions_into_a_run(
+    secured: tuple[security.Layout, str], tmp_path: Path
+) -> None:
+    """A rogue holding agent 2's certificate floods agent 3's prediction key with well-formed
+    predictions for the coming steps (accepted, they would change the trace) and garbage; none
+    arrives, and the trace is the simulator's."""
+    layout, _ = secured
+    run, steps, seed, n = "rogue2", 300, 8, paper().stages
+    rid = codec.run_id(run)
+    stop = threading.Event()
+    sent = {"spoofed": 0, "garbage": 0}
+    real: list[int] = []  # agent 0's genuine predictions, heard by the rogue: it is inside
+    with _open(layout.agent_config(2), retry=True) as rogue:
+        sub = rogue.declare_subscriber(keys.predicted(run, 0), lambda s: real.append(1))
+        pub = rogue.declare_publisher(keys.predicted(run, 3))
+        rng = np.random.default_rng(1)
+
+        def flood() -> None:
+            while not stop.is_set():
+                for step in range(steps):
+                    if stop.is_set():
+                        break
+                    pub.put(codec.encode_prediction(rid, 3, step, rng.normal(size=n) * 1e3))
+                    pub.put(rng.bytes(int(rng.integers(0, 100))))
+                    sent["spoofed"] += 1
+                    sent["garbage"] += 1
+                    time.sleep(0.0005)
+
+        thread = threading.Thread(target=flood)
+        thread.start()
+        try:
+            out = tmp_path / "attacked"
+            res = _secured_run(layout, out, run, steps, seed)
+        finally:
+            stop.set()
+            thread.join()
+            sub.undeclare()
+            pub.undeclare()
+    assert res.returncode == 0, res.stderr
+    assert min(sent.values()) > 100, sent
+    assert len(real) > 100  # the rogue was connected and admitted as agent 2 the whole time
+    sim = simulate(paper(), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(_x(out, steps), sim.x[:, 0], atol=1e-9, rtol=0)
+    net = json.loads((out / "summary.json").read_text())["network"]["per_agent"]
+    # a spoofed prediction that got through would be counted (invalid, late) or used (trace)
+    assert sum(net["invalid"]) == 0 and sum(net["late"]) == 0 and sum(net["lost"]) == 0
