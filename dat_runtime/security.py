@@ -275,13 +275,15 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         ),
         rule("monitor-subscribe", ["ingress"], ["declare_subscriber"], [every_telemetry]),
         rule("monitor-deliver", ["egress"], ["put"], [every_telemetry]),
+        # a liveliness subscriber's history arrives as token declarations: no query or reply
+        # needs allowing (checked on 1.10)
         rule(
             "liveliness-watch",
             ["ingress"],
-            ["declare_liveliness_subscriber", "liveliness_query"],
+            ["declare_liveliness_subscriber"],
             [alive],
         ),
-        rule("liveliness-deliver", ["egress"], ["liveliness_token", "reply"], [alive]),
+        rule("liveliness-deliver", ["egress"], ["liveliness_token"], [alive]),
     ]
     subjects = [{"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies = [

@@ -31,11 +31,16 @@ def paper_params() -> Params:
 
 
 def _our_processes() -> set[int]:
-    """PIDs of dat-runtime agent, monitor, router and bench processes now running."""
+    """PIDs of dat-runtime agent, monitor, router and bench processes now running under this
+    interpreter (tests start them with ``sys.executable``; a session in another virtual
+    environment on the same machine is someone else's)."""
+    import re
     import subprocess
+    import sys
 
+    ours = re.escape(sys.executable)
     out = subprocess.run(
-        ["pgrep", "-f", r"dat_runtime (agent|monitor|router|run)|bench_exchange"],
+        ["pgrep", "-f", rf"^{ours} .*(dat_runtime (agent|monitor|router|run)|bench_exchange)"],
         capture_output=True,
         text=True,
     )

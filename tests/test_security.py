@@ -193,7 +193,7 @@ def test_an_agents_certificate_publishes_only_on_its_own_keys(
     layout, _ = secured
     run = "acl"
     heard: list[tuple[str, bytes]] = []
-    tokens: list[str] = []
+    tokens: list[tuple[str, zenoh.SampleKind]] = []
     tel: list[str] = []
     with (
         _open(layout.agent_config(3), retry=True) as a3,
@@ -206,7 +206,9 @@ def test_an_agents_certificate_publishes_only_on_its_own_keys(
                 lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())),
             ),
             a3.liveliness().declare_subscriber(
-                keys.all_alive(run), lambda s: tokens.append(str(s.key_expr)), history=True
+                keys.all_alive(run),
+                lambda s: tokens.append((str(s.key_expr), s.kind)),
+                history=True,
             ),
             mon.declare_subscriber(keys.all_telemetry(run), lambda s: tel.append(str(s.key_expr))),
         ]
@@ -227,11 +229,13 @@ def test_an_agents_certificate_publishes_only_on_its_own_keys(
         while (len(heard) < 50 or len(tel) < 50) and time.monotonic() < end:
             time.sleep(0.01)
         time.sleep(0.3)  # anything the router let through would be in by now
-        for obj in (token_2, token_3, own, *subs):
+        got = (list(heard), list(tel), list(tokens))
+        for obj in (*subs, token_2, token_3, own):
             obj.undeclare()
+    heard, tel, tokens = got
     assert heard == [(keys.predicted(run, 2), b"own %d" % k) for k in range(50)]
     assert tel == [keys.telemetry(run, 2)] * 50
-    assert tokens == [keys.alive(run, 2)]
+    assert tokens == [(keys.alive(run, 2), zenoh.SampleKind.PUT)]
 
 
 def _secured_run(layout: security.Layout, out: Path, run: str, steps: int, seed: int):
