@@ -320,3 +320,24 @@ def test_agent_2s_certificate_cannot_inject_agent_3s_predictions_into_a_run(
     net = json.loads((out / "summary.json").read_text())["network"]["per_agent"]
     # a spoofed prediction that got through would be counted (invalid, late) or used (trace)
     assert sum(net["invalid"]) == 0 and sum(net["late"]) == 0 and sum(net["lost"]) == 0
+
+
+def test_the_policy_for_one_run_and_a_run_without_the_files(tmp_path: Path) -> None:
+    acl = security.router_policy(2, run="r1")
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["agent-1-publish"]["key_exprs"] == [
+        "dat/r1/agent/1/predicted",
+        "dat/r1/agent/1/telemetry",
+    ]
+    assert rules["agent-1-publish"]["flows"] == ["ingress"]
+    assert rules["agent-1-token"]["key_exprs"] == ["dat/r1/alive/1"]
+    assert {p["id"]: p["subjects"] for p in acl["policies"]} == {
+        "monitor": ["monitor"],
+        "agent-0": ["agent-0"],
+        "agent-1": ["agent-1"],
+    }
+    res = cli("security", "init", "--agents", "2", "--out", str(tmp_path / "x"), "--run", "a/b")
+    assert res.returncode == 2 and "run name 'a/b'" in res.stderr
+    security.init(tmp_path / "three", 3)  # the paper's graph has 4 agents
+    res = cli("run", "--security-dir", str(tmp_path / "three"), "--out", str(tmp_path / "o"))
+    assert res.returncode == 2 and "missing agent-3.json5" in res.stderr
