@@ -306,9 +306,9 @@ def _network(connect, listen, zenoh_config, zenoh_mode):
     from dat_runtime.runtime.process import Network
 
     if zenoh_mode is None:
-        from dat_runtime.security import config_mode
+        from dat_runtime.transport.zenoh_transport import config_file_mode
 
-        zenoh_mode = (config_mode(zenoh_config) if zenoh_config else None) or "peer"
+        zenoh_mode = (config_file_mode(zenoh_config) if zenoh_config else None) or "peer"
     if zenoh_mode not in ("peer", "client"):
         raise DatError(f"--zenoh-mode {zenoh_mode!r}: expected peer or client")
     return Network(
@@ -592,8 +592,8 @@ def security_init(
         list[str] | None,
         typer.Option(
             "--router",
-            help="Endpoint the monitor and agents connect to (repeatable) "
-            "[default: tls/127.0.0.1:7447].",
+            help="Endpoint the monitor and agents connect to (repeatable; default "
+            "tls/127.0.0.1:7447).",
             show_default=False,
         ),
     ] = None,
@@ -601,7 +601,7 @@ def security_init(
         list[str] | None,
         typer.Option(
             "--router-listen",
-            help="Endpoint the router listens on (repeatable) [default: the --router ones].",
+            help="Endpoint the router listens on (repeatable; default: the --router ones).",
             show_default=False,
         ),
     ] = None,

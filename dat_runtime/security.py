@@ -50,7 +50,6 @@ __all__ = [
     "init",
     "router_policy",
     "agent_name",
-    "config_mode",
 ]
 
 ROUTER, MONITOR, CA = "router", "monitor", "ca"
@@ -342,17 +341,6 @@ def _router_config(
 def _write_config(path: Path, body: dict[str, Any], what: str) -> None:
     head = f"// {what}; written by `dat-runtime security init`. JSON5 (plain JSON here).\n"
     path.write_text(head + json.dumps(body, indent=2) + "\n")
-
-
-def config_mode(path: str | Path) -> str | None:
-    """The ``mode`` a Zenoh JSON5 config file sets, or None if it sets none."""
-    import zenoh
-
-    try:
-        mode = json.loads(zenoh.Config.from_file(str(path)).get_json("mode"))
-    except zenoh.ZError as e:
-        raise ConfigError(f"zenoh config file {path}: {e}") from None
-    return mode if isinstance(mode, str) else None
 
 
 # -- the command ----------------------------------------------------------------------------------
