@@ -403,6 +403,13 @@ def monitor(
     rerun: RerunOpt = "off",
     allow_inadmissible: AllowOpt = False,
     announce: AnnounceOpt = False,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            help="Restart after a crash: replay the journal in --out, recover the rest from "
+            "the agents' telemetry caches, replace the results there."
+        ),
+    ] = False,
 ) -> None:
     """Collect every agent's telemetry, show progress, write the results directory."""
     from dat_runtime import results
@@ -415,7 +422,7 @@ def monitor(
     target = parse_target(rerun)
     net = _network(connect, listen, zenoh_config, zenoh_mode)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
-    results.prepare_dir(out, overwrite)
+    results.prepare_dir(out, overwrite or resume)
     asm, complete = monitor_main(
         cfg,
         params,
@@ -426,6 +433,7 @@ def monitor(
         all_stages=all_stages,
         progress=_LiveLine(cfg.run.steps),
         dashboard=None if target.kind == "off" else target,
+        resume=resume,
     )
     if not complete:
         err_console.print(
@@ -540,6 +548,15 @@ def run(
         markup=False,
         highlight=False,
     )
+    rec = summary.get("recovery", {})
+    if res.monitor_restarts:
+        out_console.print(
+            f"monitor: restarted {res.monitor_restarts} time(s); (step, agent) records "
+            f"replayed from its journal {rec.get('records_from_journal')}, recovered from the "
+            f"agents' telemetry caches {rec.get('records_recovered')}",
+            markup=False,
+            highlight=False,
+        )
 
 
 @app.command()

@@ -8,6 +8,7 @@ message names the field and the reason.
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -28,6 +29,7 @@ __all__ = [
     "load",
     "load_default",
     "resolve",
+    "telemetry_cache_batches",
 ]
 
 DEFAULT_CONFIG_NAME = "paper_example.toml"
@@ -236,6 +238,14 @@ class RuntimeConfig(_Model):
     busy processes look gone: 1 s was not enough for 32 agents on 2 cores)."""
     telemetry_every: int = Field(10, ge=1)
     """Steps per telemetry message to the monitor."""
+    monitor_outage_s: float = Field(30.0, gt=0)
+    """How long the monitor may be gone (crashed, restarting) without losing telemetry: an agent
+    that has done its steps waits this long for the monitor's receipt before it exits, and a
+    realtime agent's telemetry cache covers this long by default."""
+    telemetry_cache: int | None = Field(None, ge=1)
+    """Telemetry batches each agent keeps for a monitor that comes back (a bounded cache; older
+    batches are dropped first).  Default: the whole run in lockstep, ``monitor_outage_s`` worth
+    of batches in realtime (at most the whole run)."""
     start_at: float | None = None
     """Realtime: the common start time (Unix seconds) of agents started on their own; ``run``
     sets it for the agents it starts."""
@@ -522,3 +532,16 @@ def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
                 "--allow-inadmissible to run it anyway)"
             )
     return params
+
+
+def telemetry_cache_batches(cfg: Config) -> int:
+    """How many telemetry batches an agent keeps for a restarted monitor (``runtime.
+    telemetry_cache``, or its default: see :class:`RuntimeConfig`)."""
+    rt = cfg.runtime
+    whole_run = -(-cfg.run.steps // rt.telemetry_every)
+    if rt.telemetry_cache is not None:
+        return rt.telemetry_cache
+    if rt.clock == "realtime":
+        steps = math.ceil(rt.monitor_outage_s * 1000.0 / rt.period_ms)
+        return min(whole_run, -(-steps // rt.telemetry_every) + 1)
+    return whole_run

@@ -345,6 +345,8 @@ def test_telemetry_and_measurements(agents) -> None:
     sub = t.session.declare_subscriber(
         keys.all_telemetry("telemetry"), zenoh.handlers.FifoChannel(16)
     )
+    # what a monitor does: its telemetry subscriber, then its liveliness token
+    token = t.session.liveliness().declare_token(keys.monitor_alive("telemetry"))
     try:
         t.wait_telemetry_ready(10)
         t.publish_telemetry(3, np.array([1.0, np.nan]))
@@ -359,7 +361,13 @@ def test_telemetry_and_measurements(agents) -> None:
             window=0,
         )
         assert msg.values[0] == 1.0 and np.isnan(msg.values[1])
+        assert t.acknowledged() == 0
+        t.session.put(
+            keys.ack("telemetry", 0), codec.encode(codec.Kind.ACK, t.run_id, 0, 4, t.n, [])
+        )
+        assert t.wait_acknowledged(4, 10) == 4
     finally:
+        token.undeclare()
         sub.undeclare()
     meas = keys.measurement("telemetry", 0)
     block = zenoh.CongestionControl.BLOCK

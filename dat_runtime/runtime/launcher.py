@@ -8,7 +8,12 @@ sequence:
 1. the monitor starts and prints ``READY`` once it subscribes to the telemetry;
 2. the agents start; each prints ``READY`` once its neighbours and the monitor are matched;
 3. the launcher writes ``GO <epoch>`` to every agent (the realtime clock's common start);
-4. the agents run their steps and exit; the monitor writes the results directory and exits.
+4. the agents run their steps, wait for the monitor's receipt of their telemetry and exit; the
+   monitor writes the results directory and exits.
+
+A monitor that dies during the run (killed, crashed: a non-zero exit) is started again, up to
+``monitor_restarts`` times, with ``--resume``: it replays its journal and recovers what it missed
+from the agents' telemetry caches (:class:`_MonitorSupervisor`).  The agents do not wait for it.
 
 On Ctrl-C, a child's failure or a time-out every child is stopped (SIGTERM, then SIGKILL), so
 nothing is left running.
@@ -56,6 +61,7 @@ class Launch:
     agents_ok: int
     returncodes: dict[str, int]
     elapsed_s: float
+    monitor_restarts: int = 0
 
 
 def _python() -> list[str]:
@@ -108,6 +114,62 @@ def _wait_ready(children: list[_Child], timeout_s: float) -> None:
                 raise TransportError(f"{c.name} was not ready after {timeout_s:g} s")
 
 
+class _MonitorSupervisor:
+    """Starts the monitor again, with ``--resume``, whenever it exits with a non-zero status (at
+    most ``limit`` times).  ``children`` gets every monitor started, for :func:`_stop_all`."""
+
+    def __init__(
+        self,
+        first: _Child,
+        args: list[str],
+        env: dict[str, str],
+        children: list[_Child],
+        limit: int,
+    ) -> None:
+        self.child, self.restarts = first, 0
+        self._args, self._env, self._children, self._limit = args, env, children, limit
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="monitor-supervisor", daemon=True)
+        self._thread.start()
+
+    def _restart_needed(self) -> bool:
+        code = self.child.proc.poll()
+        return code is not None and code != 0 and self.restarts < self._limit
+
+    def _watch(self) -> None:
+        while not self._closed.wait(0.05):
+            with self._lock:
+                if self._closed.is_set() or not self._restart_needed():
+                    continue
+                code = self.child.proc.returncode
+                self.restarts += 1
+                sys.stderr.write(
+                    f"launcher: the monitor exited with status {code}; restarting it "
+                    f"({self.restarts} of {self._limit})\n"
+                )
+                self.child = _spawn("monitor", self._args, self._env)
+                self._children.append(self.child)
+
+    def wait(self, timeout: float) -> int:
+        """The exit status of the last monitor, once no restart follows; TimeoutExpired after
+        ``timeout`` seconds."""
+        end = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                code = self.child.proc.poll()
+                if code is not None and not self._restart_needed():
+                    return code
+            if time.monotonic() > end:
+                raise subprocess.TimeoutExpired("monitor", timeout)
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed.set()
+        self._thread.join(5)
+
+
 def launch(
     cfg: cfg_mod.Config,
     params: Params,
@@ -117,6 +179,7 @@ def launch(
     connect: list[str] | None = None,
     rerun: str = "off",
     extra_env: dict[str, str] | None = None,
+    monitor_restarts: int = 3,
 ) -> Launch:
     """Run the whole thing; returns when the monitor has written the results.
 
@@ -133,6 +196,7 @@ def launch(
     ready_timeout = cfg.runtime.ready_timeout_s
 
     children: list[_Child] = []
+    supervisor: _MonitorSupervisor | None = None
     t0 = time.monotonic()
     try:
         extra = [arg for ep in connect or () for arg in ("--connect", ep)]
@@ -155,6 +219,10 @@ def launch(
             agents.append(_spawn(f"agent {i}", args, env))
         children.extend(agents)
         _wait_ready(agents, ready_timeout)
+        # a restarted monitor resumes from its journal and also dials every agent
+        resume_args = [a if a != "--overwrite" else "--resume" for a in monitor_args]
+        resume_args += [arg for ep in agent_ep for arg in ("--connect", ep)]
+        supervisor = _MonitorSupervisor(monitor, resume_args, env, children, monitor_restarts)
         epoch = time.time() + 0.2
         for a in agents:
             assert a.proc.stdin is not None
@@ -165,7 +233,7 @@ def launch(
         # steps × period; beyond that something hangs
         rt = cfg.runtime
         per_step = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
-        limit = 120.0 + cfg.run.steps * per_step
+        limit = 120.0 + cfg.run.steps * per_step + rt.monitor_outage_s
         end = time.monotonic() + limit
         for a in agents:
             try:
@@ -174,13 +242,16 @@ def launch(
                 raise TransportError(f"{a.name} did not finish within {limit:.0f} s") from None
         failed = [n for n, c in codes.items() if c != 0]
         try:
-            codes["monitor"] = monitor.proc.wait(timeout=60 + rt.timeout_s)
+            codes["monitor"] = supervisor.wait(timeout=60 + rt.timeout_s + rt.monitor_outage_s)
         except subprocess.TimeoutExpired:
             raise TransportError("the monitor did not finish after the agents") from None
         if codes["monitor"] != 0:
             raise TransportError(f"the monitor exited with status {codes['monitor']}")
         if failed:
             raise TransportError(f"{', '.join(failed)} failed (exit status {codes[failed[0]]})")
-        return Launch(out, n_agents - len(failed), codes, time.monotonic() - t0)
+        elapsed = time.monotonic() - t0
+        return Launch(out, n_agents - len(failed), codes, elapsed, supervisor.restarts)
     finally:
+        if supervisor is not None:
+            supervisor.close()
         _stop_all(children)

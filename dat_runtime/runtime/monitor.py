@@ -46,6 +46,7 @@ class TraceAssembler:
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
+        self._held = np.zeros(params.n_agents, dtype=np.int64)
         self.theory = theory.analyse(params)
         self._ratio_n = self.theory.ratio**params.stages
 
@@ -59,19 +60,20 @@ class TraceAssembler:
             stages[:k], r[:k], r_hat[:k], have[:k] = self.stages, self.r, self.r_hat, old
         self.stages, self.r, self.r_hat, self.have = stages, r, r_hat, have
 
-    def add(self, agent: int, step: int, values: NDArray[np.float64]) -> bool:
-        """Store one telemetry batch starting at ``step``; False (and counted) if it does not
-        belong to this run.  A record already held is kept and counted as a duplicate."""
+    def add(self, agent: int, step: int, values: NDArray[np.float64]) -> int:
+        """Store one telemetry batch starting at ``step``; returns how many (step, agent) records
+        were new to it, 0 (and counted as rejected) if it does not belong to this run.  A record
+        already held is kept and counted as a duplicate."""
         try:
             degree = len(self.params.neighbours(agent)) if 0 <= agent < self.params.n_agents else 0
             batch = telemetry.unpack(values, self.params.stages, degree)
         except ValueError:
             self.rejected += 1
-            return False
+            return 0
         k = len(batch.r)
         if not (0 <= agent < self.params.n_agents and 0 <= step and step + k <= self.steps):
             self.rejected += 1
-            return False
+            return 0
         if step + k > len(self.have):
             self._alloc(min(self.steps, max(2 * len(self.have), step + k)))
         rows = slice(step, step + k)
@@ -87,7 +89,17 @@ class TraceAssembler:
         )
         for (j, _), row in zip(self.params.neighbours(agent), batch.links, strict=True):
             self.link_counters[(agent, j)] = np.maximum(self.link_counters[(agent, j)], row)
-        return True
+        return len(idx)
+
+    def held(self) -> NDArray[np.int64]:
+        """Per agent, how many of its steps are held from step 0 on without a gap."""
+        h = self._held
+        for i in range(self.params.n_agents):
+            k = int(h[i])
+            while k < len(self.have) and self.have[k, i]:
+                k += 1
+            h[i] = k
+        return h.copy()
 
     def complete_upto(self) -> int:
         """The newest step k such that every step ≤ k has telemetry from every agent."""

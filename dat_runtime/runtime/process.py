@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+import zenoh.ext
 
 from dat_runtime import config as cfg_mod
 from dat_runtime.core.agent import AgentCore
@@ -29,6 +30,9 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.runtime.agent import AgentResult, run_agent
 from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
+from dat_runtime.runtime.journal import NAME as JOURNAL_NAME
+from dat_runtime.runtime.journal import RECOVERED, Journal, Record, config_digest
+from dat_runtime.runtime.journal import START as JOURNAL_START
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
 from dat_runtime.transport import codec, keys
@@ -80,13 +84,16 @@ class Network:
     connect: Sequence[str] = ()
     config_file: str | None = None
 
-    def zenoh_config(self, lease_ms: int | None = None) -> zenoh.Config:
+    def zenoh_config(
+        self, lease_ms: int | None = None, options: dict[str, Any] | None = None
+    ) -> zenoh.Config:
         return make_config(
             mode=self.mode,
             listen=self.listen,
             connect=self.connect,
             config_file=self.config_file,
             lease_ms=lease_ms,
+            options=options,
         )
 
 
@@ -156,13 +163,15 @@ def agent_main(
     neighbours = params.neighbours(agent_id)
     external = rt.sensor == "external"
     transport = ZenohTransport.open(
-        net.zenoh_config(rt.lease_ms),
+        # timestamps on every sample: a restarted monitor tells what it recovered from the cache
+        net.zenoh_config(rt.lease_ms, {"timestamping/enabled": True}),
         run=rt.run,
         agent=agent_id,
         neighbours=[j for j, _ in neighbours],
         n=params.stages,
         timeout=rt.timeout_s,
         measurements=external,
+        telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
     )
     feed = _ExternalFeed(transport) if external else None
     try:
@@ -182,7 +191,7 @@ def agent_main(
             burst=burst,
         )
         sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
-        return run_agent(
+        res = run_agent(
             AgentCore(params, agent_id, mode, kalman=rt.kalman),
             shim,
             _clock(rt, epoch),
@@ -190,6 +199,23 @@ def agent_main(
             cfg.run.steps,
             telemetry_every=rt.telemetry_every,
         )
+        if expect_monitor:
+            # stay (and keep serving the telemetry cache) until the monitor holds every step:
+            # a monitor that is down or restarting recovers them from the cache
+            first = min(1.0, rt.monitor_outage_s)
+            held = transport.wait_acknowledged(res.steps_done, first)
+            if held < res.steps_done:
+                _say(
+                    f"agent {agent_id}: {res.steps_done} steps done, the monitor holds {held}; "
+                    f"waiting for it (runtime.monitor_outage_s = {rt.monitor_outage_s:g} s)"
+                )
+                held = transport.wait_acknowledged(res.steps_done, rt.monitor_outage_s - first)
+            if held < res.steps_done:
+                _say(
+                    f"agent {agent_id}: the monitor holds {held} of {res.steps_done} steps "
+                    f"after {rt.monitor_outage_s:g} s (runtime.monitor_outage_s); exiting"
+                )
+        return res
     finally:
         transport.close()
         if feed is not None:
@@ -211,9 +237,17 @@ def monitor_main(
     all_stages: bool = False,
     progress: Any = None,
     dashboard: Any = None,
+    resume: bool = False,
 ) -> tuple[TraceAssembler, bool]:
     """Collect telemetry until every step of every agent is in, the agents are all gone and quiet,
     nothing arrived for ``idle_timeout_s``, or a signal; write the results directory.
+
+    Every payload taken in is appended to the journal in ``out`` (:mod:`.journal`) before the
+    agent is told (the ack on ``dat/<run>/agent/<i>/ack``) that the monitor holds those steps.
+    ``resume``: a monitor restarted after a crash replays the journal it finds there, then
+    recovers what it missed from the agents' telemetry caches (zenoh-ext advanced subscriber:
+    history of every publisher, also of publishers it meets later, and heartbeat-driven recovery
+    of missed samples).  Without ``resume`` the journal starts afresh.
 
     ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
     streamed to it as they come in.  Returns the assembler and whether the run was complete.
@@ -223,45 +257,99 @@ def monitor_main(
     steps = cfg.run.steps
     asm = TraceAssembler(params, steps)
     run_id = codec.run_id(rt.run)
+    started = time.time()  # samples stamped earlier than this come from an agent's cache
+    config = cfg.model_dump(mode="json")
+    journal = Journal(out / JOURNAL_NAME, config_digest(config), resume=resume)
+    tally = _Tally()
+    for rec in journal.records():
+        if rec.agent == JOURNAL_START:
+            tally.starts += 1
+            continue
+        fresh = _take_payload(asm, rec.payload, rec.agent, run_id, steps)
+        tally.from_journal += fresh
+        if rec.flags & RECOVERED:
+            tally.recovered += fresh
+    tally.starts += 1
+    journal.append([Record(JOURNAL_START, 0, b"")])
+    if resume:
+        cut = journal.cut_bytes
+        torn = f", a torn last record of {cut} bytes cut off" if cut else ""
+        _say(
+            f"monitor: resumed (start {tally.starts}): {tally.from_journal} (step, agent) records "
+            f"from the journal{torn}"
+        )
     feed: _DashboardFeed | None = None
-    session = zenoh.open(net.zenoh_config(rt.lease_ms))
     stopped = False
+    try:
+        session = zenoh.open(net.zenoh_config(rt.lease_ms))
+    except BaseException:
+        journal.close()
+        raise
     try:
         if dashboard is not None:
             feed = _DashboardFeed(asm, dashboard)
-        sub = session.declare_subscriber(
-            keys.all_telemetry(rt.run), zenoh.handlers.FifoChannel(65536)
-        )
         live = session.liveliness().declare_subscriber(
             keys.all_alive(rt.run), zenoh.handlers.FifoChannel(1024), history=True
         )
-        if announce:
-            _announce("READY")
         seen: set[int] = set()
         alive: set[int] = set()
+
+        def poll_alive() -> None:
+            while (tok := live.try_recv()) is not None:
+                try:
+                    j = keys.agent_of(str(tok.key_expr), rt.run)
+                except (CodecError, ConfigError):
+                    continue
+                if tok.kind == zenoh.SampleKind.PUT:
+                    alive.add(j)
+                    seen.add(j)
+                else:
+                    alive.discard(j)
+
+        if resume:
+            # the subscriber's history query reaches the agents it is connected to when it is
+            # declared: first wait (a little) for the agents that are still there.  (Late
+            # publisher detection is off: checked with zenoh 1.10.2, its query for a publisher
+            # races the first one, and the older part of that publisher's cache can be lost.)
+            until = time.monotonic() + _RESUME_WAIT_S
+            while len(alive) < params.n_agents and time.monotonic() < until:
+                time.sleep(0.01)
+                poll_alive()
+        sub = zenoh.ext.declare_advanced_subscriber(
+            session,
+            keys.all_telemetry(rt.run),
+            zenoh.handlers.FifoChannel(65536),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=False),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+            subscriber_detection=True,
+        )
+        token = session.liveliness().declare_token(keys.monitor_alive(rt.run))
+        acks = _Acks(session, journal, asm, rt.run, run_id)
+        if announce:
+            _announce("READY")
+
+        def take() -> bool:
+            """Drain the queued telemetry into the assembler and the journal."""
+            batch = []
+            while (sample := sub.try_recv()) is not None:
+                rec = _take_telemetry(asm, sample, run_id, rt.run, steps, started, tally)
+                if rec is not None:
+                    batch.append(rec)
+            journal.append(batch)
+            return bool(batch)
+
         # the idle clock starts once an agent is there (agents may be started by hand, later);
         # until then the monitor waits ready_timeout_s as well
-        last_data = time.monotonic() + rt.ready_timeout_s
+        last_data = time.monotonic() + (0.0 if seen else rt.ready_timeout_s)
         last_report = 0.0
         try:
             while not asm.done():
-                got = False
-                while (sample := sub.try_recv()) is not None:
-                    got = True
-                    _take_telemetry(asm, sample, run_id, rt.run, steps)
-                while (tok := live.try_recv()) is not None:
-                    try:
-                        j = keys.agent_of(str(tok.key_expr), rt.run)
-                    except (CodecError, ConfigError):
-                        continue
-                    if tok.kind == zenoh.SampleKind.PUT:
-                        if not seen:
-                            last_data = time.monotonic()
-                        alive.add(j)
-                        seen.add(j)
-                    else:
-                        alive.discard(j)
+                got = take()
+                first = not seen
+                poll_alive()
                 now = time.monotonic()
+                if first and seen:
+                    last_data = now
                 if got:
                     last_data = now
                 elif seen and not alive and now - last_data > 3.0:
@@ -270,12 +358,22 @@ def monitor_main(
                     break
                 else:
                     time.sleep(0.002)
+                acks.send(now)
                 if now - last_report > 0.25:
                     if progress is not None:
                         progress(asm.live())
                     if feed is not None:
                         feed.update(asm.complete_upto() + 1)
                     last_report = now
+            if asm.done():
+                # the agents wait for the receipt of their last steps: stay until they are gone
+                # (or a few seconds), repeating it
+                acks.send(time.monotonic(), force=True)
+                end = time.monotonic() + 5.0
+                while alive and time.monotonic() < end:
+                    time.sleep(0.01)
+                    poll_alive()
+                    acks.send(time.monotonic())
         except Stopped:
             stopped = True
         ignore_signals()  # from here on a Ctrl-C or the launcher's SIGTERM must not lose results
@@ -283,24 +381,24 @@ def monitor_main(
             # the agents flush their last telemetry batch as they stop: keep draining a moment
             quiet_until = time.monotonic() + 1.0
             while time.monotonic() < quiet_until and not asm.done():
-                if (sample := sub.try_recv()) is not None:
-                    _take_telemetry(asm, sample, run_id, rt.run, steps)
+                if take():
                     quiet_until = max(quiet_until, time.monotonic() + 0.3)
                 else:
                     time.sleep(0.005)
-        while (sample := sub.try_recv()) is not None:
-            _take_telemetry(asm, sample, run_id, rt.run, steps)
+        take()
+        _undeclare_all(token, live, sub)
     except BaseException:
         if feed is not None:
             feed.sink.stop_viewer()
         raise
     finally:
         session.close()
+        journal.close()
     if progress is not None:
         progress(asm.live())
     asm.write(
         out,
-        config=cfg.model_dump(mode="json"),
+        config=config,
         source={
             "source": "run",
             "mode": "full",
@@ -310,6 +408,12 @@ def monitor_main(
             "clock": rt.clock,
             "complete": asm.done(),
             "interrupted": stopped,
+            "recovery": {
+                "monitor_starts": tally.starts,
+                "records_from_journal": tally.from_journal,
+                "records_recovered": tally.recovered,
+                "telemetry_cache_batches": cfg_mod.telemetry_cache_batches(cfg),
+            },
         },
         all_stages=all_stages,
     )
@@ -322,6 +426,59 @@ def monitor_main(
         finally:
             feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
     return asm, asm.done()
+
+
+_RESUME_WAIT_S = 5.0  # a resumed monitor waits at most this long for the agents still running
+
+
+@dataclass
+class _Tally:
+    starts: int = 0  # monitor starts on this journal, this one included
+    from_journal: int = 0  # (step, agent) records replayed from the journal
+    recovered: int = 0  # records published before the monitor that took them in had started
+
+
+class _Acks:
+    """The monitor's receipts: per agent, how many of its steps are in the journal (from step 0
+    on without a gap), sent when that grows and every second anyway (a receipt sent just as an
+    agent subscribes can be lost)."""
+
+    def __init__(
+        self, session: zenoh.Session, journal: Journal, asm: TraceAssembler, run: str, run_id: int
+    ) -> None:
+        self._session, self._journal, self._asm = session, journal, asm
+        self._run, self._run_id = run, run_id
+        self._sent = np.zeros(asm.params.n_agents, dtype=np.int64)
+        self._last, self._last_all = 0.0, 0.0
+
+    def send(self, now: float, *, force: bool = False) -> None:
+        if not force and now - self._last < 0.05:
+            return
+        self._last = now
+        held = self._asm.held()
+        every = force or now - self._last_all > 1.0
+        if every:
+            self._last_all = now
+        todo = [i for i in range(len(held)) if held[i] > 0 and (every or held[i] > self._sent[i])]
+        if not todo:
+            return
+        self._journal.sync()  # a receipt only for what is on disk
+        n = self._asm.params.stages
+        for i in todo:
+            self._session.put(
+                keys.ack(self._run, i),
+                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, []),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            self._sent[i] = held[i]
+
+
+def _undeclare_all(*objs: Any) -> None:
+    for obj in objs:
+        try:
+            obj.undeclare()
+        except zenoh.ZError:
+            pass
 
 
 class _DashboardFeed:
@@ -359,13 +516,12 @@ class _DashboardFeed:
         self._done = b
 
 
-def _take_telemetry(
-    asm: TraceAssembler, sample: zenoh.Sample, run_id: int, run: str, steps: int
-) -> None:
+def _take_payload(asm: TraceAssembler, payload: bytes, agent: int, run_id: int, steps: int) -> int:
+    """Decode one telemetry payload that came on agent ``agent``'s key and add it; returns the
+    number of new (step, agent) records (0 if invalid: counted as rejected)."""
     try:
-        agent = keys.agent_of(str(sample.key_expr), run)
         msg = codec.decode(
-            sample.payload.to_bytes(),
+            payload,
             kind=codec.Kind.TELEMETRY,
             run=run_id,
             sender=agent,
@@ -373,10 +529,37 @@ def _take_telemetry(
             window=steps // 2 + 1,  # the batch's first step is in [0, T)
             n=asm.params.stages,
         )
+    except CodecError:
+        asm.rejected += 1
+        return 0
+    return asm.add(msg.agent, msg.step, msg.values)
+
+
+def _take_telemetry(
+    asm: TraceAssembler,
+    sample: zenoh.Sample,
+    run_id: int,
+    run: str,
+    steps: int,
+    started: float,
+    tally: _Tally,
+) -> Record | None:
+    """Take one telemetry sample; returns its journal record if it brought anything new."""
+    try:
+        agent = keys.agent_of(str(sample.key_expr), run)
     except (CodecError, ConfigError):
         asm.rejected += 1
-        return
-    asm.add(msg.agent, msg.step, msg.values)
+        return None
+    payload = sample.payload.to_bytes()
+    fresh = _take_payload(asm, payload, agent, run_id, steps)
+    if not fresh:
+        return None
+    stamp = sample.timestamp
+    flags = 0
+    if stamp is not None and stamp.get_time().timestamp() < started:
+        flags = RECOVERED
+        tally.recovered += fresh
+    return Record(agent, flags, payload)
 
 
 def router_main(net: Network, *, announce: bool = False) -> None:

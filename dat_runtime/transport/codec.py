@@ -5,7 +5,7 @@ The layout is documented for other implementations in ``docs/wire-format.md``; i
     offset size type     field
      0     4    bytes    magic  b"DATR"
      4     1    u8       format version (1)
-     5     1    u8       kind: 1 prediction, 2 telemetry, 3 measurement
+     5     1    u8       kind: 1 prediction, 2 telemetry, 3 measurement, 4 ack
      6     2    u16      flags (0; reserved)
      8     4    u32      agent id of the sender
     12     4    u32      n, number of stages of the run
@@ -16,9 +16,11 @@ The layout is documented for other implementations in ``docs/wire-format.md``; i
     40     8*count f64   values, little-endian IEEE 754
 
 A prediction carries ``count == n`` values x̂_i^p(m+τ|m), p = 1..n; a measurement carries one value
-z_i(m); a telemetry payload carries ``count`` values whose meaning the runtime's telemetry schema
-defines (NaN allowed there, meaning "unknown").  :func:`decode` validates every field and raises
-:class:`CodecError` on the first problem; it never returns a partially valid message.
+z_i(m); an ack carries no values (its step is the number of the agent's steps the monitor
+holds, from step 0 on without a gap); a telemetry payload carries ``count`` values whose meaning
+the runtime's telemetry schema defines (NaN allowed there, meaning "unknown").  :func:`decode`
+validates every field and raises :class:`CodecError` on the first problem; it never returns a
+partially valid message.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ class Kind(enum.IntEnum):
     PREDICTION = 1
     TELEMETRY = 2
     MEASUREMENT = 3
+    ACK = 4
 
 
 _KINDS = {k.value: k for k in Kind}
@@ -161,6 +164,8 @@ def decode(
         raise CodecError(f"prediction with {count} values for n = {got_n} stages")
     if kind == Kind.MEASUREMENT and count != 1:
         raise CodecError(f"measurement with {count} values, expected 1")
+    if kind == Kind.ACK and count != 0:
+        raise CodecError(f"ack with {count} values, expected 0")
     if not step - window <= got_step <= step + window:
         raise CodecError(f"step {got_step} outside the window [{step - window}, {step + window}]")
     values = np.frombuffer(payload, dtype=_F8, count=count, offset=HEADER_SIZE)

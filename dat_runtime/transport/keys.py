@@ -5,7 +5,9 @@ Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal i
     dat/<run>/agent/<i>/predicted     agent i's predictions x̂_i^p(m+τ|m), p = 1..n, one per step
     dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per batch of steps
     dat/<run>/agent/<i>/measurement   z_i(m), published by an external sensor for agent i
+    dat/<run>/agent/<i>/ack           the monitor's receipt: how many of agent i's steps it holds
     dat/<run>/alive/<i>               liveliness token of agent i (declared once it can receive)
+    dat/<run>/monitor/alive           liveliness token of the monitor (declared once it subscribes)
 
 A run name is one non-empty key chunk: it must not contain ``/`` or any of the Zenoh wildcard and
 verbatim characters ``* $ # ?``, nor whitespace or control characters.
@@ -21,7 +23,9 @@ __all__ = [
     "predicted",
     "telemetry",
     "measurement",
+    "ack",
     "alive",
+    "monitor_alive",
     "all_predicted",
     "all_telemetry",
     "all_measurements",
@@ -31,7 +35,7 @@ __all__ = [
 
 ROOT = "dat"
 _FORBIDDEN = set("*$/#?")
-_TOPICS = ("predicted", "telemetry", "measurement")
+_TOPICS = ("predicted", "telemetry", "measurement", "ack")
 
 
 def validate_run(run: str) -> str:
@@ -67,6 +71,16 @@ def telemetry(run: str, agent: int) -> str:
 def measurement(run: str, agent: int) -> str:
     """Key an external sensor publishes z_i(m) on for agent ``agent``."""
     return _agent_key(run, agent, "measurement")
+
+
+def ack(run: str, agent: int) -> str:
+    """Key the monitor acknowledges agent ``agent``'s telemetry on."""
+    return _agent_key(run, agent, "ack")
+
+
+def monitor_alive(run: str) -> str:
+    """Liveliness token key of the monitor (not matched by :func:`all_alive`)."""
+    return f"{ROOT}/{validate_run(run)}/monitor/alive"
 
 
 def alive(run: str, agent: int) -> str:

@@ -8,11 +8,18 @@ Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
   drained by :meth:`ZenohTransport.drain_measurements`;
 - publishers on its own ``predicted`` and ``telemetry`` keys with ``CongestionControl.BLOCK``
   (the default, DROP, silently loses messages under load; here loss may only come from the shim);
+  the telemetry publisher is a zenoh-ext *advanced* publisher that keeps the last
+  ``telemetry_cache`` batches, sequence-numbers them (with a periodic heartbeat) and announces
+  itself, so a monitor that was down (crashed, restarting) recovers what it missed from the cache;
+- a FIFO-channel subscriber on its own ``ack`` key: the monitor's receipt of its telemetry
+  (:meth:`ZenohTransport.wait_acknowledged`);
 - its liveliness token ``dat/<run>/alive/<i>``, declared **last**, so a neighbour that sees the
   token knows i's subscribers exist.
 
 ``wait_ready(timeout)`` is the start barrier: every neighbour's token is seen and the prediction
 publisher has matching subscribers (a put right after a remote subscriber appears can be lost).
+``wait_telemetry_ready(timeout)`` waits for the monitor's liveliness token, declared after its
+telemetry subscriber (early telemetry would be recovered from the cache anyway).
 
 ``collect(m)`` (lockstep) drains the subscribers and waits, polling with a short back-off, until
 every live neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
@@ -53,6 +60,7 @@ from typing import Any, Literal
 
 import numpy as np
 import zenoh
+import zenoh.ext
 from numpy.typing import NDArray
 
 from dat_runtime.errors import CodecError, ConfigError, TransportError
@@ -176,6 +184,8 @@ class ZenohTransport:
         gone_grace: float = 0.1,
         measurements: bool = False,
         own_session: bool = False,
+        telemetry_cache: int = 1024,
+        heartbeat_s: float = 0.5,
     ) -> None:
         keys.validate_run(run)
         nb = tuple(sorted(set(neighbours)))
@@ -183,8 +193,8 @@ class ZenohTransport:
             raise ConfigError(f"agent {agent} lists itself as a neighbour")
         if n < 1:
             raise ConfigError(f"n must be >= 1, got {n}")
-        if timeout <= 0 or window < 1 or capacity < 1:
-            raise ConfigError("timeout must be > 0, window and capacity >= 1")
+        if timeout <= 0 or window < 1 or capacity < 1 or telemetry_cache < 1:
+            raise ConfigError("timeout must be > 0, window, capacity and telemetry_cache >= 1")
         self._session = session
         self._own_session = own_session
         self._run = run
@@ -204,6 +214,7 @@ class ZenohTransport:
         self._closed = False
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
+        self._acked = 0  # steps the monitor said it holds
         fifo = zenoh.handlers.FifoChannel
         block = zenoh.CongestionControl.BLOCK
         try:
@@ -220,8 +231,22 @@ class ZenohTransport:
             self._pub = session.declare_publisher(
                 keys.predicted(run, agent), congestion_control=block
             )
-            self._tel_pub = session.declare_publisher(
-                keys.telemetry(run, agent), congestion_control=block
+            self._ack_sub = session.declare_subscriber(keys.ack(run, agent), fifo(64))
+            self._tel_pub = zenoh.ext.declare_advanced_publisher(
+                session,
+                keys.telemetry(run, agent),
+                congestion_control=block,
+                cache=zenoh.ext.CacheConfig(
+                    max_samples=telemetry_cache,
+                    # a reply dropped under load would be a hole in a restarted monitor's trace
+                    replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
+                ),
+                # periodic, not sporadic: after the agent's last batch it still tells a monitor
+                # that came back how far it got, so a missing tail is asked for
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=heartbeat_s, sporadic_heartbeat=None
+                ),
+                publisher_detection=True,
             )
             self._token = session.liveliness().declare_token(keys.alive(run, agent))
         except zenoh.ZError as e:
@@ -304,17 +329,50 @@ class ZenohTransport:
             time.sleep(0.002)
 
     def wait_telemetry_ready(self, timeout: float = 10.0) -> None:
-        """Block until someone (the monitor) subscribes to this agent's telemetry key.
+        """Block until the monitor's liveliness token is seen (it is declared after the
+        monitor's telemetry subscriber).
 
         Raises TransportError on timeout.
         """
         end = time.monotonic() + timeout
-        while not self._tel_pub.matching_status.matching:
-            if time.monotonic() >= end:
+        key = keys.monitor_alive(self._run)
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
                 raise TransportError(
                     f"agent {self._agent}: no telemetry subscriber (monitor) after {timeout} s"
                 )
-            time.sleep(0.002)
+            replies = self._session.liveliness().get(key, timeout=min(left, 1.0))
+            if any(reply.ok is not None for reply in replies):
+                return
+            time.sleep(0.01)
+
+    def acknowledged(self) -> int:
+        """How many of this agent's steps the monitor last said it holds (from step 0 on)."""
+        while (sample := self._ack_sub.try_recv()) is not None:
+            try:
+                msg = codec.decode(
+                    sample.payload.to_bytes(),
+                    kind=codec.Kind.ACK,
+                    run=self._run_id,
+                    sender=self._agent,
+                    step=2**63,
+                    window=2**63,
+                    n=self._n,
+                )
+            except CodecError:
+                continue
+            self._acked = max(self._acked, msg.step)
+        return self._acked
+
+    def wait_acknowledged(self, steps: int, timeout: float) -> int:
+        """Wait until the monitor holds ``steps`` steps of this agent, at most ``timeout`` s;
+        returns how many it holds (the agent's telemetry cache serves a restarted monitor
+        meanwhile)."""
+        end = time.monotonic() + timeout
+        while self.acknowledged() < steps and time.monotonic() < end:
+            time.sleep(0.01)
+        return self._acked
 
     # -- per step --------------------------------------------------------------------------------
 
@@ -456,7 +514,7 @@ class ZenohTransport:
         if self._closed:
             return
         self._closed = True
-        for name in ("_token", "_pub", "_tel_pub", "_live_sub", "_meas_sub"):
+        for name in ("_token", "_pub", "_tel_pub", "_live_sub", "_meas_sub", "_ack_sub"):
             obj = getattr(self, name, None)
             if obj is not None:
                 _undeclare(obj)

@@ -1,0 +1,222 @@
+"""The monitor survives SIGKILL: its journal keeps what it had assembled, the agents' telemetry
+caches give it what it missed, and the trace still equals the simulator's."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dat_runtime import config
+from dat_runtime.errors import ConfigError
+from dat_runtime.runtime import journal as jr
+from dat_runtime.sim import simulate
+
+from .conftest import paper
+from .test_run import _no_children_left, _trace
+
+DIGEST = jr.config_digest({"run": "test"})
+
+
+def _records(n: int) -> list[jr.Record]:
+    return [jr.Record(i % 4, i % 2, bytes([i]) * (40 + i)) for i in range(n)]
+
+
+def test_journal_round_trip_and_a_torn_tail_is_cut_off(tmp_path: Path) -> None:
+    path = tmp_path / jr.NAME
+    with jr.Journal(path, DIGEST, resume=False) as j:
+        j.append(_records(5))
+        j.append(_records(3))
+    whole = path.stat().st_size
+    # a crash in the middle of a write: only part of the next record reached the file
+    torn = jr.Journal(path, DIGEST, resume=True)
+    torn.append([jr.Record(1, 0, b"x" * 100)])
+    torn.close()
+    os.truncate(path, whole + 30)
+    with jr.Journal(path, DIGEST, resume=True) as j:
+        assert list(j.records()) == _records(5) + _records(3)
+        assert j.cut_bytes == 30 and path.stat().st_size == whole
+        j.append([jr.Record(2, 1, b"after")])  # appends go on right after the last whole record
+    with jr.Journal(path, DIGEST, resume=True) as j:
+        assert list(j.records())[-1] == jr.Record(2, 1, b"after") and j.cut_bytes == 0
+    # a flipped byte inside a record: that record and everything after it are not trusted
+    data = bytearray(path.read_bytes())
+    data[60] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with jr.Journal(path, DIGEST, resume=True) as j:
+        assert list(j.records()) == []
+    # without resume the journal starts afresh
+    with jr.Journal(path, DIGEST, resume=False) as j:
+        assert list(j.records()) == [] and path.stat().st_size == 40
+
+
+def test_journal_of_another_run_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / jr.NAME
+    jr.Journal(path, DIGEST, resume=False).close()
+    with pytest.raises(ConfigError, match="another config"):
+        jr.Journal(path, jr.config_digest({"run": "other"}), resume=True)
+    path.write_bytes(b"not a journal at all, but long enough to hold a header")
+    with pytest.raises(ConfigError, match="not a dat-runtime journal"):
+        jr.Journal(path, DIGEST, resume=True)
+
+
+def test_default_cache_covers_the_run_or_the_outage() -> None:
+    cfg = config.load(None, ["run.steps=1001", "runtime.telemetry_every=10"])
+    assert config.telemetry_cache_batches(cfg) == 101  # lockstep: the whole run
+    rt = ["runtime.clock='realtime'", "runtime.period_ms=20", "runtime.monitor_outage_s=2"]
+    cfg = config.load(None, ["run.steps=100000", *rt])
+    assert config.telemetry_cache_batches(cfg) == 11  # 2 s = 100 steps = 10 batches, + 1
+    cfg = config.load(None, ["runtime.telemetry_cache=7"])
+    assert config.telemetry_cache_batches(cfg) == 7
+
+
+def _monitor_pid(out: Path) -> int | None:
+    found = subprocess.run(
+        ["pgrep", "-f", f"dat_runtime monitor {out}"], capture_output=True, text=True
+    )
+    pids = found.stdout.split()
+    return int(pids[0]) if pids else None
+
+
+def _check_against_the_simulator(out: Path, steps: int, seed: int) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+    assert summary["network"]["missing_telemetry"] == 0
+    got = _trace(out)
+    assert len(got["x"]) == steps * 4 and np.isfinite(got["x"]).all()
+    sim = simulate(paper(), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(got["x"].reshape(steps, 4), sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(got["r_hat"].reshape(steps, 4), sim.r_hat[:, 0], atol=1e-9, rtol=0)
+    return summary
+
+
+def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
+    """``dat-runtime run``: SIGKILL the monitor once it has journaled part of the run; the
+    launcher restarts it and the trace still has every step of every agent."""
+    steps, seed, out = 3000, 17, tmp_path / "run"
+    args = ["run", "--steps", str(steps), "--seed", str(seed), "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dat_runtime", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        journal = out / jr.NAME
+        end = time.monotonic() + 120
+        # a few batches in (the journal grows by ~1.1 kB a batch), far from the end (~1.3 MB)
+        while not (journal.exists() and journal.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() < end, proc.communicate()
+            time.sleep(0.02)
+        pid = _monitor_pid(out)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "the monitor exited with status -9; restarting it" in stderr
+    summary = _check_against_the_simulator(out, steps, seed)
+    rec = summary["recovery"]
+    assert rec["monitor_starts"] >= 2
+    assert rec["records_from_journal"] > 0  # what the killed monitor had was kept
+    assert rec["records_recovered"] > 0  # and what it missed came from the agents' caches
+    assert "recovered from the" in stdout
+    _no_children_left(out)
+
+
+def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> None:
+    """Agents and monitor as separate processes: the monitor is killed early and stays down
+    until every agent has done all its steps (they do not wait for it); restarted with
+    ``--resume`` it gets every step it did not journal from the agents' caches."""
+    from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+
+    steps, seed, out = 1500, 5, tmp_path / "hand"
+    ports = free_tcp_ports(5)
+    mon_ep, agent_ep = loopback(ports[0]), [loopback(p) for p in ports[1:]]
+    common = ["--set", f"run.steps={steps}", "--set", f"run.seed={seed}"]
+    common += ["--set", "runtime.monitor_outage_s=60"]
+    monitor_args = ["monitor", *common, "--listen", mon_ep, "--announce", "--out", str(out)]
+
+    def start(*args: str) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            [sys.executable, "-m", "dat_runtime", *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    procs: list[subprocess.Popen[str]] = []
+    waiting: list[str] = []
+    done_steps = threading.Event()
+
+    def read_stderr(p: subprocess.Popen[str], lines: list[str]) -> None:
+        for line in p.stderr:
+            lines.append(line)
+            if "steps done, the monitor holds" in line:
+                waiting.append(line)
+                if len(waiting) == 4:
+                    done_steps.set()
+
+    agent_err: list[list[str]] = [[] for _ in range(4)]
+    readers = []
+    try:
+        mon = start(*monitor_args)
+        procs.append(mon)
+        assert mon.stdout.readline().strip() == "READY", mon.stderr.read()
+        for i in range(4):
+            args = ["agent", "--id", str(i), *common, "--listen", agent_ep[i], "--connect", mon_ep]
+            args += [arg for j in range(i) for arg in ("--connect", agent_ep[j])]
+            procs.append(start(*args, "--expect-monitor"))
+            readers.append(threading.Thread(target=read_stderr, args=(procs[-1], agent_err[i])))
+            readers[-1].start()
+        journal = out / jr.NAME
+        end = time.monotonic() + 120
+        while not (journal.exists() and journal.stat().st_size > 5_000):
+            assert mon.poll() is None and time.monotonic() < end, mon.stderr.read()
+            time.sleep(0.01)
+        mon.kill()
+        mon.wait()
+        held_at_kill = journal.stat().st_size
+        # the agents run to the end with no monitor, then wait for its receipt
+        assert done_steps.wait(120), "".join(line for err in agent_err for line in err)
+        assert all(p.poll() is None for p in procs[1:])
+        restarted = start(
+            *[a for a in monitor_args if a != "--announce"],
+            "--resume",
+            *[arg for ep in agent_ep for arg in ("--connect", ep)],
+        )
+        procs.append(restarted)
+        for p in procs[1:5]:
+            assert p.wait(timeout=60) == 0, "".join(line for err in agent_err for line in err)
+        assert restarted.wait(timeout=60) == 0, restarted.stderr.read()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        for t in readers:
+            t.join(10)
+    assert held_at_kill < (out / jr.NAME).stat().st_size
+    summary = _check_against_the_simulator(out, steps, seed)
+    rec = summary["recovery"]
+    assert rec["monitor_starts"] == 2 and rec["records_from_journal"] > 0
+    # the agents had done every step before the monitor came back: all it had not journaled
+    # was published while it was down, and came from the caches
+    assert rec["records_from_journal"] + rec["records_recovered"] == steps * 4
+    _no_children_left(out)
