@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from dat_runtime import config
@@ -30,8 +32,23 @@ def paper_params() -> Params:
     return paper()
 
 
+# every process this test session starts inherits this mark, so the check below looks at (and
+# kills) only this session's processes, not those of another session running on the same host
+_MARK = f"DAT_RUNTIME_TEST_SESSION={os.getpid()}"
+os.environ["DAT_RUNTIME_TEST_SESSION"] = str(os.getpid())
+
+
+def _ours(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as f:
+            return _MARK.encode() in f.read().split(b"\0")
+    except OSError:
+        return False
+
+
 def _our_processes() -> set[int]:
-    """PIDs of dat-runtime agent, monitor, router and bench processes now running."""
+    """PIDs of this session's dat-runtime agent, monitor, router and bench processes now
+    running."""
     import subprocess
 
     out = subprocess.run(
@@ -39,13 +56,12 @@ def _our_processes() -> set[int]:
         capture_output=True,
         text=True,
     )
-    return {int(p) for p in out.stdout.split()}
+    return {pid for pid in map(int, out.stdout.split()) if _ours(pid)}
 
 
 @pytest.fixture(scope="session", autouse=True)
 def nothing_left_running():
     """Every process a test starts, it stops: checked once the whole session is over."""
-    import os
     import signal
     import time
 
