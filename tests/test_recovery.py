@@ -128,6 +128,7 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     assert "the monitor exited with status -9; restarting it" in stderr
     summary = _check_against_the_simulator(out, steps, seed)
     rec = summary["recovery"]
+    print(f"run, monitor killed mid-run: {rec}")  # the figures, for -s
     assert rec["monitor_starts"] >= 2
     assert rec["records_from_journal"] > 0  # what the killed monitor had was kept
     assert rec["records_recovered"] > 0  # and what it missed came from the agents' caches
@@ -215,6 +216,7 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
     assert held_at_kill < (out / jr.NAME).stat().st_size
     summary = _check_against_the_simulator(out, steps, seed)
     rec = summary["recovery"]
+    print(f"separate processes, monitor down until the agents were done: {rec}")
     assert rec["monitor_starts"] == 2 and rec["records_from_journal"] > 0
     # the agents had done every step before the monitor came back: all it had not journaled
     # was published while it was down, and came from the caches
