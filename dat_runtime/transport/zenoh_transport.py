@@ -11,7 +11,7 @@ Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
   the telemetry publisher is a zenoh-ext *advanced* publisher that keeps the last
   ``telemetry_cache`` batches, sequence-numbers them (with a periodic heartbeat) and announces
   itself, so a monitor that was down (crashed, restarting) recovers what it missed from the cache;
-- a FIFO-channel subscriber on its own ``ack`` key: the monitor's receipt of its telemetry
+- a ring-channel subscriber on its own ``ack`` key: the monitor's receipt of its telemetry
   (:meth:`ZenohTransport.wait_acknowledged`);
 - its liveliness token ``dat/<run>/alive/<i>``, declared **last**, so a neighbour that sees the
   token knows i's subscribers exist.
@@ -231,7 +231,11 @@ class ZenohTransport:
             self._pub = session.declare_publisher(
                 keys.predicted(run, agent), congestion_control=block
             )
-            self._ack_sub = session.declare_subscriber(keys.ack(run, agent), fifo(64))
+            # a ring, not a FIFO: the agent reads acks only at the end, and a full FIFO would
+            # block the session's receiving thread; the newest ack says all
+            self._ack_sub = session.declare_subscriber(
+                keys.ack(run, agent), zenoh.handlers.RingChannel(4)
+            )
             self._tel_pub = zenoh.ext.declare_advanced_publisher(
                 session,
                 keys.telemetry(run, agent),
