@@ -19,7 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from dat_runtime import __version__, config
-from dat_runtime.errors import DatError
+from dat_runtime.errors import ConfigError, DatError
 
 app = typer.Typer(
     add_completion=False,
@@ -423,6 +423,13 @@ def monitor(
     net = _network(connect, listen, zenoh_config, zenoh_mode)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite or resume)
+    from dat_runtime.runtime import journal
+
+    if (out / journal.NAME).exists() and not (overwrite or resume):
+        raise ConfigError(
+            f"--out {out}: holds a monitor's journal; pass --resume to continue that run or "
+            "--overwrite to start afresh"
+        )
     asm, complete = monitor_main(
         cfg,
         params,

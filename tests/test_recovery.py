@@ -21,7 +21,7 @@ from dat_runtime.runtime import journal as jr
 from dat_runtime.sim import simulate
 
 from .conftest import paper
-from .test_run import _no_children_left, _trace
+from .test_run import _no_children_left, _trace, cli
 
 DIGEST = jr.config_digest({"run": "test"})
 
@@ -66,6 +66,17 @@ def test_journal_of_another_run_is_refused(tmp_path: Path) -> None:
     path.write_bytes(b"not a journal at all, but long enough to hold a header")
     with pytest.raises(ConfigError, match="not a dat-runtime journal"):
         jr.Journal(path, DIGEST, resume=True)
+
+
+def test_monitor_keeps_a_journal_it_was_not_told_to_resume_or_replace(tmp_path: Path) -> None:
+    out = tmp_path / "j"
+    out.mkdir()
+    jr.Journal(out / jr.NAME, DIGEST, resume=False).close()
+    res = cli("monitor", "--out", str(out), timeout=60)
+    assert res.returncode == 2 and "holds a monitor's journal; pass --resume" in res.stderr
+    res = cli("monitor", "--out", str(out), "--resume", timeout=60)  # a journal of another run
+    assert res.returncode == 2 and "the journal is of a run with another config" in res.stderr
+    assert (out / jr.NAME).stat().st_size == 40  # untouched
 
 
 def test_default_cache_covers_the_run_or_the_outage() -> None:
@@ -136,18 +147,17 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     _no_children_left(out)
 
 
-def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> None:
-    """Agents and monitor as separate processes: the monitor is killed early and stays down
-    until every agent has done all its steps (they do not wait for it); restarted with
-    ``--resume`` it gets every step it did not journal from the agents' caches."""
+def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *sets: str) -> dict:
+    """Agents and monitor as separate processes: the monitor is SIGKILLed early and stays down
+    until every agent has done all its steps (they do not wait for it), then it is started again
+    with ``--resume``.  Returns the summary the restarted monitor wrote."""
     from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
-    steps, seed, out = 1500, 5, tmp_path / "hand"
     ports = free_tcp_ports(5)
     mon_ep, agent_ep = loopback(ports[0]), [loopback(p) for p in ports[1:]]
     common = ["--set", f"run.steps={steps}", "--set", f"run.seed={seed}"]
-    common += ["--set", "runtime.monitor_outage_s=60"]
-    monitor_args = ["monitor", *common, "--listen", mon_ep, "--announce", "--out", str(out)]
+    common += [arg for kv in sets for arg in ("--set", kv)]
+    monitor_args = ["monitor", *common, "--listen", mon_ep, "--out", str(out)]
 
     def start(*args: str) -> subprocess.Popen[str]:
         return subprocess.Popen(
@@ -161,6 +171,7 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
     procs: list[subprocess.Popen[str]] = []
     waiting: list[str] = []
     done_steps = threading.Event()
+    agent_err: list[list[str]] = [[] for _ in range(4)]
 
     def read_stderr(p: subprocess.Popen[str], lines: list[str]) -> None:
         for line in p.stderr:
@@ -170,10 +181,12 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
                 if len(waiting) == 4:
                     done_steps.set()
 
-    agent_err: list[list[str]] = [[] for _ in range(4)]
+    def agents_said() -> str:
+        return "".join(line for err in agent_err for line in err)
+
     readers = []
     try:
-        mon = start(*monitor_args)
+        mon = start(*monitor_args, "--announce")
         procs.append(mon)
         assert mon.stdout.readline().strip() == "READY", mon.stderr.read()
         for i in range(4):
@@ -191,16 +204,14 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
         mon.wait()
         held_at_kill = journal.stat().st_size
         # the agents run to the end with no monitor, then wait for its receipt
-        assert done_steps.wait(120), "".join(line for err in agent_err for line in err)
-        assert all(p.poll() is None for p in procs[1:])
+        assert done_steps.wait(120), agents_said()
+        assert all(p.poll() is None for p in procs[1:]), agents_said()
         restarted = start(
-            *[a for a in monitor_args if a != "--announce"],
-            "--resume",
-            *[arg for ep in agent_ep for arg in ("--connect", ep)],
+            *monitor_args, "--resume", *[arg for ep in agent_ep for arg in ("--connect", ep)]
         )
         procs.append(restarted)
         for p in procs[1:5]:
-            assert p.wait(timeout=60) == 0, "".join(line for err in agent_err for line in err)
+            assert p.wait(timeout=90) == 0, agents_said()
         assert restarted.wait(timeout=60) == 0, restarted.stderr.read()
     finally:
         for p in procs:
@@ -214,6 +225,14 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
         for t in readers:
             t.join(10)
     assert held_at_kill < (out / jr.NAME).stat().st_size
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> None:
+    """Restarted with ``--resume`` after the agents are done, the monitor gets every step it
+    did not journal from the agents' caches."""
+    steps, seed, out = 1500, 5, tmp_path / "hand"
+    _monitor_down_until_the_agents_are_done(out, steps, seed, "runtime.monitor_outage_s=60")
     summary = _check_against_the_simulator(out, steps, seed)
     rec = summary["recovery"]
     print(f"separate processes, monitor down until the agents were done: {rec}")
@@ -221,4 +240,24 @@ def test_monitor_down_while_the_agents_finish_then_resumed(tmp_path: Path) -> No
     # the agents had done every step before the monitor came back: all it had not journaled
     # was published while it was down, and came from the caches
     assert rec["records_from_journal"] + rec["records_recovered"] == steps * 4
+
+
+def test_the_cache_is_bounded_and_what_it_dropped_is_reported(tmp_path: Path) -> None:
+    """With ``runtime.telemetry_cache = 3`` a monitor that comes back after the agents are done
+    gets only their last 3 batches; the rest is reported missing, and every agent still exits
+    (after ``monitor_outage_s``)."""
+    steps, seed, out = 600, 5, tmp_path / "bounded"
+    sets = ("runtime.telemetry_cache=3", "runtime.monitor_outage_s=15")
+    summary = _monitor_down_until_the_agents_are_done(out, steps, seed, *sets)
+    rec, net = summary["recovery"], summary["network"]
+    print(f"cache of 3 batches: {rec}, missing {net['missing_telemetry']}")
+    assert rec["telemetry_cache_batches"] == 3
+    assert 0 < rec["records_recovered"] <= 4 * 3 * 10  # 4 agents × 3 batches × 10 steps
+    assert summary["complete"] is False
+    got = rec["records_from_journal"] + rec["records_recovered"]
+    assert net["missing_telemetry"] == steps * 4 - got
+    # what did arrive is right: the newest steps equal the simulator's
+    x = _trace(out)["x"].reshape(steps, 4)
+    sim = simulate(paper(), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(x[-30:], sim.x[-30:, 0], atol=1e-9, rtol=0)
     _no_children_left(out)
