@@ -246,8 +246,9 @@ def monitor_main(
     agent is told (the ack on ``dat/<run>/agent/<i>/ack``) that the monitor holds those steps.
     ``resume``: a monitor restarted after a crash replays the journal it finds there, then
     recovers what it missed from the agents' telemetry caches (zenoh-ext advanced subscriber:
-    history of every publisher, also of publishers it meets later, and heartbeat-driven recovery
-    of missed samples).  Without ``resume`` the journal starts afresh.
+    the history of every agent it is connected to when it subscribes, for which it first waits
+    up to 5 s, and heartbeat-driven recovery of missed samples).  Without ``resume`` the journal
+    starts afresh.
 
     ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
     streamed to it as they come in.  Returns the assembler and whether the run was complete.
