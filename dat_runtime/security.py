@@ -249,7 +249,23 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
     base = f"{keys.ROOT}/{run}"
     every_predicted = f"{base}/agent/*/predicted"
     every_telemetry = f"{base}/agent/*/telemetry"
+    # zenoh-ext's advanced publisher and subscriber (the telemetry cache a restarted monitor
+    # recovers from) talk under <key>/@adv/...: heartbeats, detection tokens, cache queries
+    every_telemetry_adv = f"{every_telemetry}/@adv/**"
     alive = f"{base}/alive/*"
+    monitor_alive = f"{base}/monitor/alive"
+    every_ack = f"{base}/agent/*/ack"
+    every_message = [
+        "put",
+        "delete",
+        "declare_subscriber",
+        "query",
+        "declare_queryable",
+        "reply",
+        "liveliness_token",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
+    ]
 
     def rule(rid: str, flows: list[str], messages: list[str], key_exprs: list[str]) -> dict:
         return {
@@ -283,6 +299,20 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
             [alive],
         ),
         rule("liveliness-deliver", ["egress"], ["liveliness_token"], [alive]),
+        # the monitor's receipts (ack) and its token, which agents wait for before step 0
+        rule("monitor-ack", ["ingress"], ["put"], [every_ack]),
+        rule("monitor-token", ["ingress"], ["liveliness_token"], [monitor_alive]),
+        rule(
+            "monitor-watch",
+            ["ingress", "egress"],
+            ["declare_liveliness_subscriber", "liveliness_token", "liveliness_query", "reply"],
+            [monitor_alive],
+        ),
+        # the advanced subscriber: every kind of message on the telemetry's @adv side, both ways,
+        # and the cached telemetry itself coming back as replies
+        rule("monitor-recover", ["ingress", "egress"], every_message, [every_telemetry_adv]),
+        rule("monitor-recovered", ["ingress", "egress"], ["query", "reply"], [every_telemetry]),
+        rule("agent-see-recovery", ["egress"], every_message, [every_telemetry_adv]),
     ]
     subjects = [{"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies = [
@@ -293,6 +323,11 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
                 "monitor-deliver",
                 "liveliness-watch",
                 "liveliness-deliver",
+                "monitor-ack",
+                "monitor-token",
+                "monitor-watch",
+                "monitor-recover",
+                "monitor-recovered",
             ],
             "subjects": [MONITOR],
         }
@@ -303,6 +338,8 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         "agent-see-subscribers",
         "liveliness-watch",
         "liveliness-deliver",
+        "monitor-watch",
+        "agent-see-recovery",
     ]
     for i in range(n_agents):
         name = agent_name(i)
@@ -313,10 +350,17 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         rules.append(
             rule(f"{name}-token", ["ingress"], ["liveliness_token"], [f"{base}/alive/{i}"])
         )
+        # its telemetry cache (heartbeats, detection token, the queryable and its replies) and
+        # the monitor's receipts for it
+        own_adv = f"{own}/telemetry/@adv/**"
+        rules.append(rule(f"{name}-cache", ["ingress"], every_message, [own_adv]))
+        rules.append(rule(f"{name}-cached", ["ingress"], ["reply"], [f"{own}/telemetry"]))
+        rules.append(rule(f"{name}-ack", ["ingress"], ["declare_subscriber"], [f"{own}/ack"]))
+        rules.append(rule(f"{name}-ack-deliver", ["egress"], ["put"], [f"{own}/ack"]))
+        own_rules = [f"{name}-{r}" for r in ("publish", "token", "cache", "cached", "ack",
+                                             "ack-deliver")]  # fmt: skip
         subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append(
-            {"id": name, "rules": [f"{name}-publish", f"{name}-token", *shared], "subjects": [name]}
-        )
+        policies.append({"id": name, "rules": [*own_rules, *shared], "subjects": [name]})
     return {
         "enabled": True,
         "default_permission": "deny",
