@@ -32,7 +32,8 @@ def paper_params() -> Params:
     return paper()
 
 
-_SESSION_MARK = "DAT_TEST_SESSION"
+# not DAT_*: the launcher keeps DAT_* settings from its children, and the mark must reach them
+_SESSION_MARK = "TEST_SESSION_OF_DAT_RUNTIME"
 
 
 def _our_processes() -> set[int]:
