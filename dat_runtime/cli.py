@@ -2,10 +2,13 @@
 
 Every command takes an optional CONFIG (TOML; the embedded paper example when omitted) and
 ``--set dotted.key=value`` overrides.  Bad input prints ``error: <field>: <reason>`` and exits 2.
+``agent``, ``monitor`` and ``router`` also read their options from ``DAT_*`` environment variables
+and a Zenoh config file (:mod:`dat_runtime.settings` has the precedence).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,7 +21,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from dat_runtime import __version__, config
+from dat_runtime import __version__, config, settings
 from dat_runtime.errors import DatError
 
 app = typer.Typer(
@@ -286,27 +289,50 @@ ZenohConfigOpt = Annotated[
     Path | None,
     typer.Option(
         "--zenoh-config",
-        help="A Zenoh JSON5 config file to start from.",
-        envvar="ZENOH_CONFIG",
+        help="A Zenoh JSON5 config file to start from (also $ZENOH_CONFIG).",
         show_default=False,
     ),
 ]
 ZenohModeOpt = Annotated[
-    str, typer.Option("--zenoh-mode", help="peer (default) or client (connect to a router).")
+    str | None,
+    typer.Option(
+        "--zenoh-mode",
+        help="peer or client (connect to a router); default: the Zenoh config file's, else peer.",
+        show_default=False,
+    ),
 ]
 AnnounceOpt = Annotated[bool, typer.Option("--announce", hidden=True)]
+HeartbeatOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Write a heartbeat file here from the main loop (`dat-runtime health` checks it).",
+        show_default=False,
+    ),
+]
+HeartbeatSOpt = Annotated[float, typer.Option(help="Seconds between heartbeat writes.")]
+
+# command-line parameters whose settings field has another name; the launcher's protocol options
+_FIELD = {"config_path": "config", "agent_id": "id", "announce": None, "wait_go": None}
 
 
-def _network(connect, listen, zenoh_config, zenoh_mode):
+def _settings(ctx: typer.Context, cls: type) -> Any:
+    """The command's settings: what the command line gave, over DAT_* and ZENOH_CONFIG."""
+    given = {  # click's ParameterSource, by name (typer may bundle its own click)
+        _FIELD.get(name, name): value
+        for name, value in ctx.params.items()
+        if _FIELD.get(name, name) and ctx.get_parameter_source(name).name == "COMMANDLINE"
+    }
+    return settings.load(cls, given)
+
+
+def _network(s: Any, mode: str | None):
     from dat_runtime.runtime.process import Network
 
-    if zenoh_mode not in ("peer", "client"):
-        raise DatError(f"--zenoh-mode {zenoh_mode!r}: expected peer or client")
     return Network(
-        mode=zenoh_mode,
-        listen=tuple(listen or ()),
-        connect=tuple(connect or ()),
-        config_file=str(zenoh_config) if zenoh_config else None,
+        mode=mode,
+        listen=s.listen,
+        connect=s.connect,
+        config_file=str(s.zenoh_config) if s.zenoh_config else None,
     )
 
 
@@ -339,12 +365,21 @@ class _LiveLine:
 
 @app.command()
 def agent(
+    ctx: typer.Context,
     config_path: ConfigArg = None,
-    agent_id: Annotated[int, typer.Option("--id", help="This agent's id (0-based).")] = ...,
+    agent_id: Annotated[
+        str | None,
+        typer.Option(
+            "--id",
+            help="This agent's id (0-based), or 'hostname': the StatefulSet ordinal of the host "
+            "name (agents-3 is 3).",
+            show_default=False,
+        ),
+    ] = None,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
-    zenoh_mode: ZenohModeOpt = "peer",
+    zenoh_mode: ZenohModeOpt = None,
     sets: SetOpt = None,
     allow_inadmissible: AllowOpt = False,
     announce: AnnounceOpt = False,
@@ -352,22 +387,31 @@ def agent(
     expect_monitor: Annotated[
         bool, typer.Option(help="Wait until a monitor subscribes to the telemetry before starting.")
     ] = False,
+    heartbeat: HeartbeatOpt = None,
+    heartbeat_s: HeartbeatSOpt = 1.0,
 ) -> None:
-    """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh."""
+    """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh.
+
+    Every option can also be set as DAT_<OPTION> (DAT_ID, DAT_CONNECT, ...; see the README).
+    """
     from dat_runtime.runtime.process import Stopped, agent_main, on_signals
 
     on_signals(die_with_parent=announce)
-    cfg = _load(config_path, sets, {})
-    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
+    s = _settings(ctx, settings.AgentSettings)
+    agent_id = s.agent_id()
+    cfg = _load(s.config, list(s.sets), {})
+    params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
     try:
         res = agent_main(
             cfg,
             params,
             agent_id,
-            _network(connect, listen, zenoh_config, zenoh_mode),
+            _network(s, s.zenoh_mode),
             announce=announce,
             wait_go=wait_go,
-            expect_monitor=expect_monitor,
+            expect_monitor=s.expect_monitor,
+            heartbeat=s.heartbeat,
+            heartbeat_s=s.heartbeat_s,
         )
     except Stopped:
         sys.exit(143)
@@ -388,12 +432,13 @@ def agent(
 
 @app.command()
 def monitor(
+    ctx: typer.Context,
     config_path: ConfigArg = None,
     out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
-    zenoh_mode: ZenohModeOpt = "peer",
+    zenoh_mode: ZenohModeOpt = None,
     sets: SetOpt = None,
     all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
@@ -403,29 +448,36 @@ def monitor(
     rerun: RerunOpt = "off",
     allow_inadmissible: AllowOpt = False,
     announce: AnnounceOpt = False,
+    heartbeat: HeartbeatOpt = None,
+    heartbeat_s: HeartbeatSOpt = 1.0,
 ) -> None:
-    """Collect every agent's telemetry, show progress, write the results directory."""
+    """Collect every agent's telemetry, show progress, write the results directory.
+
+    Every option can also be set as DAT_<OPTION> (DAT_OUT, DAT_RERUN, ...; see the README).
+    """
     from dat_runtime import results
     from dat_runtime.dashboard.sink import parse_target
     from dat_runtime.runtime.process import monitor_main, on_signals
 
     on_signals(die_with_parent=announce)
-    cfg = _load(config_path, sets, {})
-    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
-    target = parse_target(rerun)
-    net = _network(connect, listen, zenoh_config, zenoh_mode)
-    out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
-    results.prepare_dir(out, overwrite)
+    s = _settings(ctx, settings.MonitorSettings)
+    cfg = _load(s.config, list(s.sets), {})
+    params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
+    target = parse_target(s.rerun)
+    out = s.out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
+    results.prepare_dir(out, s.overwrite)
     asm, complete = monitor_main(
         cfg,
         params,
-        net,
+        _network(s, s.zenoh_mode),
         out,
         announce=announce,
-        idle_timeout_s=idle_timeout,
-        all_stages=all_stages,
+        idle_timeout_s=s.idle_timeout,
+        all_stages=s.all_stages,
         progress=_LiveLine(cfg.run.steps),
         dashboard=None if target.kind == "off" else target,
+        heartbeat=s.heartbeat,
+        heartbeat_s=s.heartbeat_s,
     )
     if not complete:
         err_console.print(
@@ -438,24 +490,53 @@ def monitor(
 
 @app.command()
 def router(
+    ctx: typer.Context,
     listen: ListenOpt = None,
     connect: ConnectOpt = None,
     zenoh_config: ZenohConfigOpt = None,
     announce: AnnounceOpt = False,
+    heartbeat: HeartbeatOpt = None,
+    heartbeat_s: HeartbeatSOpt = 1.0,
 ) -> None:
-    """A Zenoh router in Python for runs across machines (agents use --zenoh-mode client)."""
-    from dat_runtime.runtime.process import Network, on_signals, router_main
+    """A Zenoh router in Python for runs across machines (agents use --zenoh-mode client).
+
+    It listens on --listen, else the Zenoh config file's endpoints, else tcp/127.0.0.1:7447.
+    Every option can also be set as DAT_<OPTION> (DAT_LISTEN, ...; see the README).
+    """
+    from dat_runtime.runtime.process import on_signals, router_main
 
     on_signals(die_with_parent=announce)
+    s = _settings(ctx, settings.RouterSettings)
     router_main(
-        Network(
-            mode="router",
-            listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
-            connect=tuple(connect or ()),
-            config_file=str(zenoh_config) if zenoh_config else None,
-        ),
-        announce=announce,
+        _network(s, "router"), announce=announce, heartbeat=s.heartbeat, heartbeat_s=s.heartbeat_s
     )
+
+
+@app.command()
+def health(
+    path: Annotated[
+        Path | None,
+        typer.Argument(help="The heartbeat file (default: $DAT_HEARTBEAT).", show_default=False),
+    ] = None,
+) -> None:
+    """Exit 0 if an agent's, the monitor's or a router's heartbeat file is fresh, else 1.
+
+    The process writes it from its main loop (--heartbeat), so a fresh file means the loop is
+    advancing: a container HEALTHCHECK or a Kubernetes probe.
+    """
+    from dat_runtime.runtime.health import check
+
+    where = path or os.environ.get("DAT_HEARTBEAT")
+    if not where:
+        raise DatError("health: no heartbeat file: give PATH or set DAT_HEARTBEAT")
+    state = check(where)
+    (out_console if state.healthy else err_console).print(
+        ("healthy: " if state.healthy else "unhealthy: ") + state.message,
+        markup=False,
+        highlight=False,
+    )
+    if not state.healthy:
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
 from dat_runtime.runtime.clock import Clock
+from dat_runtime.runtime.health import Heartbeat
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
 from dat_runtime.transport.base import LinkCounters, Transport, total
 
@@ -44,8 +45,11 @@ def run_agent(
     steps: int,
     stop: threading.Event | None = None,
     telemetry_every: int = 1,
+    heartbeat: Heartbeat | None = None,
 ) -> AgentResult:
     """Run ``steps`` steps (or until ``stop`` is set); returns what was done.
+
+    ``heartbeat`` is told after each step (it writes its file about once a second).
 
     Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
     loop ends for any reason, so the monitor gets every step that was done.
@@ -80,6 +84,8 @@ def run_agent(
             core.decide_and_apply(m, inbox)  # eq4-1, eq4-5
             sensor.advance(m)
             done = m + 1
+            if heartbeat is not None:
+                heartbeat.step(done)
             if len(batch) == telemetry_every:
                 transport.publish_telemetry(
                     first, telemetry.pack(batch, total(transport.counters()), links())

@@ -29,6 +29,7 @@ from pathlib import Path
 from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
 from dat_runtime.errors import TransportError
+from dat_runtime.settings import is_settings_variable
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
 __all__ = ["Launch", "launch"]
@@ -129,7 +130,9 @@ def launch(
     ports = free_tcp_ports(n_agents + 1)
     monitor_ep = loopback(ports[0])
     agent_ep = [loopback(p) for p in ports[1:]]
-    env = {**os.environ, **(extra_env or {})}
+    # the children get their settings from here, not from this process's DAT_* / ZENOH_CONFIG
+    env = {k: v for k, v in os.environ.items() if not is_settings_variable(k)}
+    env.update(extra_env or {})
     ready_timeout = cfg.runtime.ready_timeout_s
 
     children: list[_Child] = []

@@ -6,11 +6,22 @@ it is ready (``READY``) and, for agents, then waits for ``GO <epoch>`` on stdin,
 start every agent at once on a common epoch.  Everything meant for people goes to stderr.
 
 SIGTERM and SIGINT end a process cleanly: the Zenoh session is closed (no exit hang, NOTES.md), the
-monitor still writes what it has.
+monitor still writes what it has.  This holds for a process that is PID 1 (a container's entry
+point): the handlers are Python's own, and no wait blocks in native code for long (a client's
+connection attempts last :data:`ATTEMPT_MS` each), so the kernel delivers the signal and Python acts
+on it.
+
+A client session (``mode: client``) keeps trying its connect endpoints until
+``runtime.ready_timeout_s`` has passed, so processes may be started in any order: agents and the
+monitor before their router.
+
+With a heartbeat path, each process writes its heartbeat file (:mod:`dat_runtime.runtime.health`)
+from its own main loop: ``dat-runtime health`` then tells a stuck process from a working one.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -29,6 +40,7 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.runtime.agent import AgentResult, run_agent
 from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
+from dat_runtime.runtime.health import Heartbeat
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
 from dat_runtime.transport import codec, keys
@@ -36,7 +48,19 @@ from dat_runtime.transport.shim import FaultShim, GilbertElliott
 from dat_runtime.transport.zenoh_transport import Mode as ZMode
 from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
-__all__ = ["Network", "Stopped", "agent_main", "monitor_main", "router_main", "on_signals"]
+__all__ = [
+    "ATTEMPT_MS",
+    "Network",
+    "Stopped",
+    "agent_main",
+    "monitor_main",
+    "router_main",
+    "on_signals",
+    "open_session",
+]
+
+ATTEMPT_MS = 1000
+"""A client's connection attempt lasts this long; between attempts signals are handled."""
 
 
 class Stopped(Exception):
@@ -73,21 +97,66 @@ def on_signals(*, die_with_parent: bool = False) -> None:
 
 @dataclass(frozen=True)
 class Network:
-    """Where a process's Zenoh session listens and connects."""
+    """Where a process's Zenoh session listens and connects.
 
-    mode: ZMode = "peer"
+    ``mode`` None: the config file's mode, else peer; empty ``listen`` / ``connect``: the config
+    file's endpoints, else none.
+    """
+
+    mode: ZMode | None = "peer"
     listen: Sequence[str] = ()
     connect: Sequence[str] = ()
     config_file: str | None = None
 
-    def zenoh_config(self, lease_ms: int | None = None) -> zenoh.Config:
+    def zenoh_config(
+        self, lease_ms: int | None = None, connect_timeout_ms: int = 10_000
+    ) -> zenoh.Config:
         return make_config(
             mode=self.mode,
             listen=self.listen,
             connect=self.connect,
             config_file=self.config_file,
             lease_ms=lease_ms,
+            connect_timeout_ms=connect_timeout_ms,
         )
+
+
+def open_session(net: Network, lease_ms: int | None, wait_s: float) -> zenoh.Session:
+    """Open ``net``'s session.  A client retries its connect endpoints for up to ``wait_s``
+    seconds, in attempts of :data:`ATTEMPT_MS` (a signal is acted on between two attempts)."""
+    config = net.zenoh_config(lease_ms, ATTEMPT_MS)
+    client = json.loads(config.get_json("mode")) == "client"
+    deadline = time.monotonic() + wait_s
+    waited = False
+    while True:
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as e:
+            endpoints = ", ".join(_endpoints(config, "connect/endpoints")) or "none"
+            if not client or time.monotonic() >= deadline:
+                raise TransportError(
+                    f"opening the Zenoh session failed (connect endpoints: {endpoints}): {e}"
+                ) from None
+            if not waited:
+                _say(f"waiting for a Zenoh router at {endpoints} (up to {wait_s:.0f} s)")
+                waited = True
+            config = net.zenoh_config(lease_ms, ATTEMPT_MS)  # a config is used up by open
+            continue
+        if waited:
+            _say("connected to the Zenoh router")
+        return session
+
+
+def _endpoints(config: zenoh.Config, key: str) -> list[str]:
+    """``listen/endpoints`` or ``connect/endpoints``: a list, or one list per mode in a file."""
+    value = json.loads(config.get_json(key)) or []
+    if isinstance(value, dict):
+        value = value.get(json.loads(config.get_json("mode")) or "peer", [])
+    return [str(v) for v in value]
+
+
+def _heartbeat(path: Path | None, interval_s: float, **kwargs: Any) -> Heartbeat | None:
+    return None if path is None else Heartbeat(path, interval_s=interval_s, **kwargs)
 
 
 def _say(text: str) -> None:
@@ -147,16 +216,34 @@ def agent_main(
     wait_go: bool = False,
     expect_monitor: bool = False,
     mode: Mode = Mode.FULL,
+    heartbeat: Path | None = None,
+    heartbeat_s: float = 1.0,
 ) -> AgentResult:
-    """Run one agent to the end of the run (or until a signal); returns what it did."""
+    """Run one agent to the end of the run (or until a signal); returns what it did.
+
+    ``heartbeat``: write the heartbeat file there every ``heartbeat_s`` seconds.
+    """
     if not 0 <= agent_id < params.n_agents:
         raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")
     rt = cfg.runtime
     keys.validate_run(rt.run)
     neighbours = params.neighbours(agent_id)
     external = rt.sensor == "external"
-    transport = ZenohTransport.open(
-        net.zenoh_config(rt.lease_ms),
+    # the longest a step may take: lockstep, a silent neighbour is given up on after timeout_s
+    step_bound = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
+    hb = _heartbeat(
+        heartbeat,
+        heartbeat_s,
+        role="agent",
+        ident=agent_id,
+        steps=cfg.run.steps,
+        step_bound_s=step_bound,
+    )
+    if hb is not None:
+        hb.waiting(rt.ready_timeout_s, "the Zenoh session")
+    transport = ZenohTransport(
+        open_session(net, rt.lease_ms, rt.ready_timeout_s),
+        own_session=True,
         run=rt.run,
         agent=agent_id,
         neighbours=[j for j, _ in neighbours],
@@ -166,11 +253,17 @@ def agent_main(
     )
     feed = _ExternalFeed(transport) if external else None
     try:
+        if hb is not None:
+            hb.waiting(rt.ready_timeout_s, "the neighbours")
         transport.wait_ready(rt.ready_timeout_s)
         if expect_monitor:
+            if hb is not None:
+                hb.waiting(rt.ready_timeout_s, "the monitor")
             transport.wait_telemetry_ready(rt.ready_timeout_s)
         if announce:
             _announce("READY")
+        if wait_go and hb is not None:
+            hb.waiting(rt.ready_timeout_s, "the launcher's GO")
         epoch = _wait_go() if wait_go else None
         burst = rt.burst and GilbertElliott(**rt.burst.model_dump())
         shim = FaultShim(
@@ -182,14 +275,21 @@ def agent_main(
             burst=burst,
         )
         sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
-        return run_agent(
+        clock = _clock(rt, epoch)
+        if hb is not None and isinstance(clock, Realtime):  # it sleeps until the common epoch
+            hb.waiting(max(0.0, clock.epoch - time.time()) + step_bound, "the start time")
+        res = run_agent(
             AgentCore(params, agent_id, mode, kalman=rt.kalman),
             shim,
-            _clock(rt, epoch),
+            clock,
             sensor,
             cfg.run.steps,
             telemetry_every=rt.telemetry_every,
+            heartbeat=hb,
         )
+        if hb is not None:
+            hb.done(res.steps_done)
+        return res
     finally:
         transport.close()
         if feed is not None:
@@ -211,12 +311,16 @@ def monitor_main(
     all_stages: bool = False,
     progress: Any = None,
     dashboard: Any = None,
+    heartbeat: Path | None = None,
+    heartbeat_s: float = 1.0,
 ) -> tuple[TraceAssembler, bool]:
     """Collect telemetry until every step of every agent is in, the agents are all gone and quiet,
     nothing arrived for ``idle_timeout_s``, or a signal; write the results directory.
 
     ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
-    streamed to it as they come in.  Returns the assembler and whether the run was complete.
+    streamed to it as they come in.  ``heartbeat``: write the heartbeat file there every
+    ``heartbeat_s`` seconds (its step: the steps complete from every agent).  Returns the
+    assembler and whether the run was complete.
     """
     rt = cfg.runtime
     keys.validate_run(rt.run)
@@ -224,7 +328,10 @@ def monitor_main(
     asm = TraceAssembler(params, steps)
     run_id = codec.run_id(rt.run)
     feed: _DashboardFeed | None = None
-    session = zenoh.open(net.zenoh_config(rt.lease_ms))
+    hb = _heartbeat(heartbeat, heartbeat_s, role="monitor", steps=steps)
+    if hb is not None:
+        hb.waiting(rt.ready_timeout_s, "the Zenoh session")
+    session = open_session(net, rt.lease_ms, rt.ready_timeout_s)
     stopped = False
     try:
         if dashboard is not None:
@@ -270,6 +377,8 @@ def monitor_main(
                     break
                 else:
                     time.sleep(0.002)
+                if hb is not None:
+                    hb.step(asm.complete_upto() + 1)
                 if now - last_report > 0.25:
                     if progress is not None:
                         progress(asm.live())
@@ -298,6 +407,8 @@ def monitor_main(
         session.close()
     if progress is not None:
         progress(asm.live())
+    if hb is not None:
+        hb.waiting(60.0, "the results to be written")
     asm.write(
         out,
         config=cfg.model_dump(mode="json"),
@@ -321,6 +432,8 @@ def monitor_main(
             _say(f"monitor: {err}")
         finally:
             feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
+    if hb is not None:
+        hb.done(asm.complete_upto() + 1)
     return asm, asm.done()
 
 
@@ -379,20 +492,46 @@ def _take_telemetry(
     asm.add(msg.agent, msg.step, msg.values)
 
 
-def router_main(net: Network, *, announce: bool = False) -> None:
-    """A Zenoh router in this process, until SIGTERM or SIGINT."""
-    session = zenoh.open(
-        make_config(
-            mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
-        )
+def router_main(
+    net: Network,
+    *,
+    announce: bool = False,
+    heartbeat: Path | None = None,
+    heartbeat_s: float = 1.0,
+) -> None:
+    """A Zenoh router in this process, until SIGTERM or SIGINT.
+
+    Empty ``net.listen``: the config file's listen endpoints, or ``tcp/127.0.0.1:7447``.
+    """
+    hb = _heartbeat(heartbeat, heartbeat_s, role="router")
+    if hb is not None:
+        hb.waiting(10.0, "the Zenoh session")
+    config = make_config(
+        mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
     )
+    if not _endpoints(config, "listen/endpoints"):
+        config = make_config(
+            mode="router",
+            listen=["tcp/127.0.0.1:7447"],
+            connect=net.connect,
+            config_file=net.config_file,
+        )
+    listening = ", ".join(_endpoints(config, "listen/endpoints"))
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as e:
+        raise TransportError(f"the router cannot listen on {listening}: {e}") from None
     try:
         try:
             if announce:
                 _announce("READY")
-            _say(f"router listening on {', '.join(net.listen) or 'the default endpoints'}")
+            _say(f"router listening on {listening}")
             while True:
-                time.sleep(3600)
+                if hb is None:
+                    time.sleep(3600)
+                else:
+                    hb.step()
+                    time.sleep(hb.interval_s)
         except Stopped:
             pass
     finally:

@@ -98,11 +98,11 @@ def _insert(config: zenoh.Config, key: str, value: Any) -> None:
 
 def make_config(
     *,
-    mode: Mode = "peer",
+    mode: Mode | None = "peer",
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     config_file: str | Path | None = None,
-    multicast_scouting: bool = False,
+    multicast_scouting: bool | None = None,
     connect_retry: bool | None = None,
     connect_timeout_ms: int = 10_000,
     retry_period_ms: tuple[int, int] = (100, 1_000),
@@ -112,8 +112,10 @@ def make_config(
     """Build a ``zenoh.Config`` from typed arguments.
 
     - ``config_file``: start from this JSON5 file instead of the defaults; the other arguments
-      are applied on top of it (``listen`` / ``connect`` only when non-empty).
-    - ``multicast_scouting``: off by default (one host, no multicast; peers are given endpoints).
+      are applied on top of it (``listen`` / ``connect`` only when non-empty, ``mode`` only when
+      not None: None keeps the file's mode, or Zenoh's default, peer).
+    - ``multicast_scouting``: None turns it off without a config file (one host, no multicast;
+      peers are given endpoints) and keeps the file's setting with one.
     - ``connect_retry``: keep trying the ``connect`` endpoints for ``connect_timeout_ms`` (−1:
       forever) with back-off ``retry_period_ms = (initial, max)``.  Default: on for clients
       (a client started before its router would otherwise exit at once), off otherwise.
@@ -123,7 +125,7 @@ def make_config(
 
     Raises ConfigError for invalid values (Zenoh rejects unknown keys).
     """
-    if mode not in ("peer", "client", "router"):
+    if mode not in ("peer", "client", "router", None):
         raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
     if config_file is not None:
         try:
@@ -132,8 +134,13 @@ def make_config(
             raise ConfigError(f"zenoh config file {config_file}: {e}") from None
     else:
         config = zenoh.Config()
+    if mode is None:
+        mode = json.loads(config.get_json("mode")) or "peer"  # null: the file does not say
     _insert(config, "mode", mode)
-    _insert(config, "scouting/multicast/enabled", bool(multicast_scouting))
+    if multicast_scouting is None and config_file is None:
+        multicast_scouting = False
+    if multicast_scouting is not None:
+        _insert(config, "scouting/multicast/enabled", bool(multicast_scouting))
     if listen:
         _insert(config, "listen/endpoints", list(listen))
     if connect:
