@@ -125,6 +125,13 @@ class _Process(_Common):
     def _overrides(cls, value: Any) -> Any:
         return _split(value, r"\n")
 
+    @field_validator("zenoh_mode", mode="before")
+    @classmethod
+    def _mode(cls, value: Any) -> Any:
+        if value is not None and value not in ("peer", "client"):
+            raise ValueError("expected peer or client")
+        return value
+
 
 class AgentSettings(_Process):
     id: int | Literal["hostname"] | None = None
