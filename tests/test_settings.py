@@ -96,7 +96,7 @@ def _zenoh_file(tmp_path: Path) -> Path:
     f = tmp_path / "zenoh.json5"
     f.write_text(
         '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7009"] },'
-        " listen: { endpoints: [\"tcp/127.0.0.1:7010\"] },"
+        ' listen: { endpoints: ["tcp/127.0.0.1:7010"] },'
         " scouting: { multicast: { enabled: true } } }"
     )
     return f
@@ -211,7 +211,8 @@ def test_dat_id_hostname_uses_the_pods_ordinal() -> None:
             env={**base, "DAT_ID": "hostname"},
         )
 
-    res = agent_as("agents-7")  # the paper example has agents 0..3: the id 7 reached the range check
+    # the paper example has agents 0..3: the ordinal 7 reached the range check
+    res = agent_as("agents-7")
     assert res.returncode == 2 and res.stderr == "error: --id 7: the graph has agents 0..3\n"
     res = agent_as("agents")
     assert res.returncode == 2
