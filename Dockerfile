@@ -21,7 +21,9 @@ RUN python3 -m venv /opt/dat \
     && /opt/dat/bin/dat-runtime --version
 
 FROM ${BASE_IMAGE}
-RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/dat dat
+# a non-root user; /results is where the deploy/ files put the monitor's results
+RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/dat dat \
+    && install -d -o 10001 -g 10001 /results
 COPY --from=build /opt/dat /opt/dat
 # every agent, monitor or router started in the container writes its heartbeat here, from its
 # main loop; `dat-runtime health` fails once the file is older than the process promised

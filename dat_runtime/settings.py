@@ -14,7 +14,8 @@ option the first of these that gives a value wins:
 A value given on the command line replaces the environment's whole value (``--connect`` replaces
 ``DAT_CONNECT``, ``--set`` replaces ``DAT_SET``).  Lists in the environment are JSON lists, or
 endpoints separated by commas (``DAT_CONNECT=tcp/10.0.0.5:7447,tcp/10.0.0.6:7447``), or overrides
-one per line (``DAT_SET``).  Booleans accept 1/0, true/false, yes/no, on/off.
+one per line (``DAT_SET``).  Booleans accept 1/0, true/false, yes/no, on/off.  An empty variable
+counts as unset.
 
 The agent id (``--id``, ``DAT_ID``) is a number, or ``hostname``: the ordinal at the end of the
 host name, as a Kubernetes StatefulSet names its pods (``agents-3`` is agent 3).  The manifests in
@@ -90,6 +91,7 @@ class _Common(BaseSettings):
         extra="forbid",
         populate_by_name=True,
         allow_inf_nan=False,
+        env_ignore_empty=True,  # DAT_CONFIG= (as compose writes an unset ${VAR}) means unset
     )
 
     connect: Annotated[tuple[str, ...], NoDecode] = ()
