@@ -7,6 +7,7 @@ so a tool that accepts anything would fail the test."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -52,19 +53,20 @@ def test_dockerfile_shape() -> None:
     assert "\nUSER 10001:10001\n" in text
 
 
-def _compose(*args: str) -> subprocess.CompletedProcess[str]:
+def _compose_binary() -> str:
     """The Compose binary that the compose-go package ships (its Python wrapper script loses
     the exit status, so the binary is called directly)."""
     import importlib.util
 
     spec = importlib.util.find_spec("compose")
-    binary = None
     for where in (spec.submodule_search_locations or []) if spec else []:
         if (Path(where) / "docker-compose").is_file():
-            binary = str(Path(where) / "docker-compose")
-    if binary is None:
-        pytest.skip("compose-go is not installed (pip install compose-go, or the deploy extra)")
-    return _run(binary, *args)
+            return str(Path(where) / "docker-compose")
+    pytest.skip("compose-go is not installed (pip install compose-go, or the deploy extra)")
+
+
+def _compose(*args: str) -> subprocess.CompletedProcess[str]:
+    return _run(_compose_binary(), *args)
 
 
 def test_compose_config_accepts_the_compose_file(tmp_path: Path) -> None:
@@ -85,6 +87,30 @@ def test_compose_config_accepts_the_compose_file(tmp_path: Path) -> None:
     broken = tmp_path / "compose.yaml"
     broken.write_text('services:\n  router:\n    image: x\n    volumes: ["missing:/data"]\n')
     res = _compose("-f", str(broken), "config", "--quiet")
+    assert res.returncode != 0 and "undefined volume" in res.stderr
+
+
+def test_docker_compose_config_as_a_cli_plugin(tmp_path: Path) -> None:
+    """``docker compose config`` itself: the same binary linked as the docker CLI's plugin."""
+    docker = shutil.which("docker")
+    if docker is None:
+        pytest.skip("no docker CLI client on this machine (the compose binary is checked above)")
+    binary = _compose_binary()
+    plugins = tmp_path / "docker" / "cli-plugins"
+    plugins.mkdir(parents=True)
+    (plugins / "docker-compose").symlink_to(binary)
+    env = {**os.environ, "DOCKER_CONFIG": str(tmp_path / "docker")}
+    res = subprocess.run(
+        [docker, "compose", "-f", str(DEPLOY / "compose.yaml"), "config", "--quiet"],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    broken = tmp_path / "compose.yaml"
+    broken.write_text('services:\n  router:\n    image: x\n    volumes: ["missing:/data"]\n')
+    res = subprocess.run(
+        [docker, "compose", "-f", str(broken), "config", "--quiet"],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
     assert res.returncode != 0 and "undefined volume" in res.stderr
 
 

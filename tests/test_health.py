@@ -270,3 +270,37 @@ def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path)
     finally:
         _stop(procs)
     assert "Traceback" not in agent0.stderr.read()
+
+
+def test_the_monitor_writes_its_heartbeat_from_its_loop(tmp_path: Path) -> None:
+    """A monitor with no agents: its loop runs (heartbeat ``running``), gives up after the idle
+    timeout, writes its results and says ``done``."""
+    hb = tmp_path / "monitor.json"
+    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
+    env = base | {
+        "DAT_HEARTBEAT": str(hb),
+        "DAT_HEARTBEAT_S": "0.1",
+        "DAT_IDLE_TIMEOUT": "3",
+        "DAT_SET": "runtime.ready_timeout_s=1.0",
+        "DAT_OUT": str(tmp_path / "out"),
+    }
+    mon = subprocess.Popen(
+        [*PYTHON_M, "monitor"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        env=env,
+    )  # fmt: skip
+    phases: set[str] = set()
+    try:
+        end = time.monotonic() + 60
+        while mon.poll() is None and time.monotonic() < end:
+            try:
+                phases.add(json.loads(hb.read_text())["phase"])
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.05)
+        assert mon.wait(timeout=30) == 0, mon.stderr.read()
+    finally:
+        _stop([mon])
+    assert "running" in phases
+    data = json.loads(hb.read_text())
+    assert data["role"] == "monitor" and data["phase"] == "done" and data["steps"] == 1000
+    assert (tmp_path / "out" / "summary.json").exists()
