@@ -82,11 +82,14 @@ services:
   viewer:
     <<: *dat
     # Rerun's web viewer and its gRPC proxy, from the same image (the rerun binary ships in it);
-    # no usage data is sent (analytics disabled first)
+    # no usage data is sent (analytics disabled first).  rerun ignores SIGTERM as PID 1, so the
+    # shell stays PID 1 and passes SIGTERM on (`docker compose stop` then ends it at once).
     entrypoint: ["/bin/sh", "-c"]
     command:
-      - rerun analytics disable && exec rerun --serve-web --bind 0.0.0.0
-        --web-viewer-port 9090 --port 9876
+      - >-
+        rerun analytics disable >/dev/null || exit 1;
+        rerun --serve-web --bind 0.0.0.0 --web-viewer-port 9090 --port 9876 &
+        trap 'kill $$!' TERM INT; wait $$!
     ports:
       - "${DAT_WEB_PORT:-9090}:9090"
       - "${DAT_GRPC_PORT:-9876}:9876"

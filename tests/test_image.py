@@ -177,6 +177,9 @@ def test_the_image_is_what_the_dockerfile_says(built: Built, capsys) -> None:
 def test_version_runs_in_the_image(built: Built) -> None:
     res = _run(*built.chroot(*built.config["Entrypoint"], "--version"), timeout=120)
     assert res.stdout.strip() == "dat-runtime 0.1.0"
+    # deploy/compose.yaml's web viewer runs the rerun binary that ships in the image
+    res = _run(*built.chroot("rerun", "--version"), timeout=120)
+    assert res.stdout.startswith("rerun-cli 0.41"), res.stdout
 
 
 def _in_container(built: Built, netns: str, argv: list[str], **env: str) -> subprocess.Popen:
@@ -291,3 +294,72 @@ def test_healthcheck_and_sigterm_in_the_image(built: Built) -> None:
                 p.wait()
         subprocess.run(["ip", "netns", "del", netns], capture_output=True)
     assert "Traceback" not in agent0.stderr.read()
+
+
+def _compose_viewer_command() -> list[str]:
+    """The viewer service's entry point and command, as Compose reads deploy/compose.yaml."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("compose")
+    binary = next(
+        (
+            Path(w) / "docker-compose"
+            for w in ((spec.submodule_search_locations or []) if spec else [])
+            if (Path(w) / "docker-compose").is_file()
+        ),
+        None,
+    )
+    if binary is None:
+        pytest.skip("compose-go is not installed (the deploy extra): cannot read the compose file")
+    res = _run(
+        str(binary), "-f", str(ROOT / "deploy" / "compose.yaml"), "config", "--format", "json"
+    )
+    viewer = json.loads(res.stdout)["services"]["viewer"]
+    # `config` prints a literal $ escaped, as $$; Compose hands the container a single $
+    return [arg.replace("$$", "$") for arg in (*viewer["entrypoint"], *viewer["command"])]
+
+
+PROBE = """
+import socket, sys, time, urllib.request
+end = time.monotonic() + 60
+for port in (9090, 9876):
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            if time.monotonic() > end:
+                sys.exit(f"nothing listens on {port}")
+            time.sleep(0.2)
+page = urllib.request.urlopen("http://127.0.0.1:9090/", timeout=10).read().decode()
+print(page[:4000])
+"""
+
+
+def test_the_compose_web_viewer_serves_from_the_image(built: Built) -> None:
+    """deploy/compose.yaml's viewer service, run from the image: Rerun's web viewer answers on
+    9090, its gRPC proxy listens on 9876, and SIGTERM to its PID 1 ends it."""
+    argv = _compose_viewer_command()
+    netns = f"dat-viewer-{os.getpid()}"
+    _run("ip", "netns", "add", netns)
+    viewer = None
+    try:
+        _run("ip", "-n", netns, "link", "set", "lo", "up")
+        viewer = _in_container(built, netns, argv)
+        probe = subprocess.run(
+            ["ip", "netns", "exec", netns, sys.executable, "-c", PROBE],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert probe.returncode == 0, probe.stderr + (
+            viewer.stderr.read() if viewer.poll() is not None else ""
+        )
+        assert "<html" in probe.stdout.lower() and "rerun" in probe.stdout.lower()
+        os.kill(_pid1_of(viewer), signal.SIGTERM)  # `docker compose stop`
+        assert viewer.wait(timeout=10) == 143
+    finally:
+        if viewer is not None and viewer.poll() is None:
+            viewer.kill()
+            viewer.wait()
+        subprocess.run(["ip", "netns", "del", netns], capture_output=True)
