@@ -241,16 +241,21 @@ def agent_main(
     )
     if hb is not None:
         hb.waiting(rt.ready_timeout_s, "the Zenoh session")
-    transport = ZenohTransport(
-        open_session(net, rt.lease_ms, rt.ready_timeout_s),
-        own_session=True,
-        run=rt.run,
-        agent=agent_id,
-        neighbours=[j for j, _ in neighbours],
-        n=params.stages,
-        timeout=rt.timeout_s,
-        measurements=external,
-    )
+    session = open_session(net, rt.lease_ms, rt.ready_timeout_s)
+    try:
+        transport = ZenohTransport(
+            session,
+            own_session=True,
+            run=rt.run,
+            agent=agent_id,
+            neighbours=[j for j, _ in neighbours],
+            n=params.stages,
+            timeout=rt.timeout_s,
+            measurements=external,
+        )
+    except BaseException:
+        session.close()  # an open session left behind can hang the exit (NOTES.md)
+        raise
     feed = _ExternalFeed(transport) if external else None
     try:
         if hb is not None:
