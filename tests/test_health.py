@@ -272,24 +272,36 @@ def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path)
     assert "Traceback" not in agent0.stderr.read()
 
 
-def test_the_monitor_writes_its_heartbeat_from_its_loop(tmp_path: Path) -> None:
-    """A monitor with no agents: its loop runs (heartbeat ``running``), gives up after the idle
-    timeout, writes its results and says ``done``."""
+def test_the_monitor_waits_for_its_router_and_writes_its_heartbeat(tmp_path: Path) -> None:
+    """A client monitor started before its router waits for it, then (no agents come) its loop
+    runs (heartbeat ``running``), gives up after the idle timeout, writes its results and says
+    ``done``."""
     hb = tmp_path / "monitor.json"
+    (port,) = free_tcp_ports(1)
     base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
     env = base | {
+        "DAT_ZENOH_MODE": "client",
+        "DAT_CONNECT": loopback(port),
         "DAT_HEARTBEAT": str(hb),
         "DAT_HEARTBEAT_S": "0.1",
         "DAT_IDLE_TIMEOUT": "3",
-        "DAT_SET": "runtime.ready_timeout_s=1.0",
+        "DAT_SET": "runtime.ready_timeout_s=20.0",
         "DAT_OUT": str(tmp_path / "out"),
     }
     mon = subprocess.Popen(
         [*PYTHON_M, "monitor"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         env=env,
     )  # fmt: skip
+    router = None
     phases: set[str] = set()
     try:
+        _wait_for(hb.exists, 30, "the monitor's heartbeat")
+        time.sleep(2.0)  # the monitor is trying to reach a router that is not there yet
+        assert json.loads(hb.read_text())["phase"] == "waiting"
+        router = subprocess.Popen(
+            [*PYTHON_M, "router"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env=base | {"DAT_LISTEN": loopback(port)},
+        )  # fmt: skip
         end = time.monotonic() + 60
         while mon.poll() is None and time.monotonic() < end:
             try:
@@ -297,9 +309,12 @@ def test_the_monitor_writes_its_heartbeat_from_its_loop(tmp_path: Path) -> None:
             except (OSError, ValueError):
                 pass
             time.sleep(0.05)
-        assert mon.wait(timeout=30) == 0, mon.stderr.read()
+        assert mon.wait(timeout=60) == 0, mon.stderr.read()
     finally:
-        _stop([mon])
+        _stop([mon] + ([router] if router is not None else []))
+    err = mon.stderr.read()
+    assert "waiting for a Zenoh router at " + loopback(port) in err
+    assert "connected to the Zenoh router" in err
     assert "running" in phases
     data = json.loads(hb.read_text())
     assert data["role"] == "monitor" and data["phase"] == "done" and data["steps"] == 1000
