@@ -344,15 +344,18 @@ def test_the_policy_for_one_run_and_a_run_without_the_files(tmp_path: Path) -> N
 
 
 def test_agent_and_monitor_take_the_zenoh_mode_of_their_config_file(tmp_path: Path) -> None:
-    from dat_runtime.cli import _network
-    from dat_runtime.transport.zenoh_transport import config_file_mode
+    import json
+
+    from dat_runtime.runtime.process import Network
+
+    def mode(config_file: Path | None, flag: str | None) -> str:
+        net = Network(mode=flag, config_file=str(config_file) if config_file else None)
+        return json.loads(net.zenoh_config().get_json("mode"))
 
     layout = security.Layout(tmp_path / "pki")
     security.init(layout.root, 1)
-    assert config_file_mode(layout.agent_config(0)) == "client"
-    assert config_file_mode(layout.router_config()) == "router"
-    assert _network(None, None, layout.agent_config(0), None).mode == "client"
-    assert _network(None, None, layout.agent_config(0), "peer").mode == "peer"  # the flag wins
-    assert _network(None, None, None, None).mode == "peer"
-    empty = _write(tmp_path / "empty.json5", {})
-    assert config_file_mode(empty) is None and _network(None, None, empty, None).mode == "peer"
+    assert mode(layout.agent_config(0), None) == "client"
+    assert mode(layout.router_config(), None) == "router"
+    assert mode(layout.agent_config(0), "peer") == "peer"  # the flag wins
+    assert mode(None, None) == "peer"
+    assert mode(_write(tmp_path / "empty.json5", {}), None) == "peer"

@@ -72,7 +72,6 @@ __all__ = [
     "make_config",
     "loopback",
     "free_tcp_ports",
-    "config_file_mode",
     "ZenohTransport",
 ]
 
@@ -172,15 +171,6 @@ def make_config(
     for key, value in (options or {}).items():
         _insert(config, key, value)
     return config
-
-
-def config_file_mode(path: str | Path) -> str | None:
-    """The ``mode`` a Zenoh JSON5 config file sets, or None if it sets none."""
-    try:
-        mode = json.loads(zenoh.Config.from_file(str(path)).get_json("mode"))
-    except zenoh.ZError as e:
-        raise ConfigError(f"zenoh config file {path}: {e}") from None
-    return mode if isinstance(mode, str) else None
 
 
 class ZenohTransport:
