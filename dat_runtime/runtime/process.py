@@ -163,6 +163,7 @@ def agent_main(
         n=params.stages,
         timeout=rt.timeout_s,
         measurements=external,
+        hold_when_cut_off=net.mode == "client",
     )
     feed = _ExternalFeed(transport) if external else None
     try:

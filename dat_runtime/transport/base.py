@@ -21,6 +21,14 @@ received" for any reason; the counters say which:
 - ``invalid``: a payload failed validation (CodecError) and was discarded.
 
 ``received`` counts step-m messages the network delivered in time (before the shim's decision).
+
+Faults a link lived through (kept by transports that can see them, zero otherwise):
+
+- ``gone``: the neighbour's liveliness token disappeared (process ended or killed, link cut);
+- ``back``: it reappeared after being gone (a restarted process, a healed link, a reconnection);
+- ``recovered``: step messages that arrived not on the prediction key but as the answer to this
+  agent asking the neighbour for its newest prediction (the message put during an outage was lost;
+  they are included in ``received``).
 """
 
 from __future__ import annotations
@@ -46,6 +54,9 @@ class LinkCounters:
     lost: int = 0
     late: int = 0
     invalid: int = 0
+    gone: int = 0
+    back: int = 0
+    recovered: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict (for logs and telemetry)."""
@@ -60,11 +71,8 @@ def total(counters: Mapping[int, LinkCounters]) -> LinkCounters:
     """Sum of the counters over all links."""
     out = LinkCounters()
     for c in counters.values():
-        out.received += c.received
-        out.injected_drops += c.injected_drops
-        out.lost += c.lost
-        out.late += c.late
-        out.invalid += c.invalid
+        for name, value in asdict(c).items():
+            setattr(out, name, getattr(out, name) + value)
     return out
 
 

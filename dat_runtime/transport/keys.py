@@ -5,6 +5,9 @@ Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal i
     dat/<run>/agent/<i>/predicted     agent i's predictions x̂_i^p(m+τ|m), p = 1..n, one per step
     dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per batch of steps
     dat/<run>/agent/<i>/measurement   z_i(m), published by an external sensor for agent i
+    dat/<run>/agent/<i>/latest        queryable: agent i's newest prediction payload (the same
+                                      bytes it last put on ``predicted``), for a neighbour that
+                                      rejoins or has to resynchronise
     dat/<run>/alive/<i>               liveliness token of agent i (declared once it can receive)
 
 A run name is one non-empty key chunk: it must not contain ``/`` or any of the Zenoh wildcard and
@@ -21,6 +24,7 @@ __all__ = [
     "predicted",
     "telemetry",
     "measurement",
+    "latest",
     "alive",
     "all_predicted",
     "all_telemetry",
@@ -31,7 +35,7 @@ __all__ = [
 
 ROOT = "dat"
 _FORBIDDEN = set("*$/#?")
-_TOPICS = ("predicted", "telemetry", "measurement")
+_TOPICS = ("predicted", "telemetry", "measurement", "latest")
 
 
 def validate_run(run: str) -> str:
@@ -67,6 +71,11 @@ def telemetry(run: str, agent: int) -> str:
 def measurement(run: str, agent: int) -> str:
     """Key an external sensor publishes z_i(m) on for agent ``agent``."""
     return _agent_key(run, agent, "measurement")
+
+
+def latest(run: str, agent: int) -> str:
+    """Key of agent ``agent``'s queryable that answers with its newest prediction payload."""
+    return _agent_key(run, agent, "latest")
 
 
 def alive(run: str, agent: int) -> str:

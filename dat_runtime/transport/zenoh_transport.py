@@ -16,14 +16,45 @@ publisher has matching subscribers (a put right after a remote subscriber appear
 
 ``collect(m)`` (lockstep) drains the subscribers and waits, polling with a short back-off, until
 every live neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
-SIGKILL: ~ms; a hung process: after the session lease) or that stays silent for ``timeout``
-seconds is given up on for this step and counted as ``lost``.  After a token disappears its
-sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
+SIGKILL: ~ms; a hung process or a cut link: after the session lease) or that stays silent for
+``timeout`` seconds is given up on for this step and counted as ``lost``.  After a token disappears
+its sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
 removal can overtake the last messages the neighbour sent before closing (seen in about 1 of 30
-clean shutdowns here).  Messages for later steps are kept
-for their step; messages for closed steps are counted as ``late``; payloads that fail validation
-(including a step more than ``window`` away) as ``invalid``.  ``collect(m, deadline=t)``
-(realtime) waits at most until ``time.monotonic() >= t``; whatever is missing then is lost.
+clean shutdowns here).  Messages for later steps are kept for their step; messages for closed
+steps are counted as ``late``; payloads that fail validation (including a step more than
+``window`` away) as ``invalid``.  ``collect(m, deadline=t)`` (realtime) waits at most until
+``time.monotonic() >= t``; whatever is missing then is lost.
+
+Falling out of step and back in (lockstep).  Two neighbours wait for each other as above only while
+they are *in step*.  A neighbour falls out of step when its message for a step was lost while its
+token was gone, and when its token reappears after being gone (a restarted process starts out of
+step with everyone, ``rejoin``); a live neighbour that timed out stays in step.
+While j is out of step, i keeps its newest step s_j heard from j (from any valid message, even
+one too far ahead to keep, or from j's answer to a query, below) and at step m:
+
+- j's step-m message is there: i takes it, and j is in step again unless a later step was
+  heard from it (a message kept from before an outage proves nothing);
+- s_j ≥ m: j is at or past step m, and its step-m message, put before its later ones, is not
+  coming (lost in the outage, or sent before this process existed): i does not wait;
+- otherwise (j is behind, or not heard from since it came back): i waits while j makes progress,
+  at most ``timeout`` seconds since its last message (or since it came back), so a neighbour
+  catching up is waited for and a silent one is not waited for again and again.
+
+So after an outage the agents that ran ahead wait, and those behind run up to them without
+waiting for messages that were never delivered; then all are in step again.  The rule for
+*in-step* neighbours is unchanged, so messages for future steps that arrive out of order are still
+kept and their step still waited for.  Each agent answers queries on ``keys.latest`` with its
+newest prediction payload; i asks j when j comes back and every ``ask_every`` seconds while it
+waits for j, so a message put while a route was down (a reconnection, a restarted router) is
+recovered (counted ``recovered``) and a neighbour's step is learnt even when it sends nothing new
+because it waits for i.  ``newest_steps()`` asks every neighbour at once: how a restarted agent
+learns the current step.
+
+``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
+session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
+because *this* agent is cut off, e.g. the router restarts or this host's link is down) and is
+waited for as if it were live and silent.  In peer mode a vanished token cannot be told apart from
+a lost link, so there it always means gone.
 
 Back-pressure: samples wait in bounded FIFO channels (``capacity`` per neighbour) until the next
 ``collect`` drains them, and publishers BLOCK.  A transport left open without collecting will,
@@ -47,6 +78,7 @@ import json
 import math
 import socket
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -176,6 +208,9 @@ class ZenohTransport:
         gone_grace: float = 0.1,
         measurements: bool = False,
         own_session: bool = False,
+        rejoin: bool = False,
+        ask_every: float = 0.2,
+        hold_when_cut_off: bool = False,
     ) -> None:
         keys.validate_run(run)
         nb = tuple(sorted(set(neighbours)))
@@ -202,6 +237,19 @@ class ZenohTransport:
         self._grace = float(gone_grace)
         self._step = 0  # the step messages are validated against while draining
         self._closed = False
+        now = time.monotonic()
+        self._in_step: set[int] = set() if rejoin else set(nb)  # see "out of step" above
+        self._newest: dict[int, int] = {}  # j -> newest step heard from j since it left step
+        self._heard = dict.fromkeys(nb, now)  # j -> when j was last heard from (or came back)
+        self._asked: dict[int, float] = {}  # j -> when j was last asked for its newest prediction
+        self._seen: set[int] = set()  # neighbours whose token was seen at least once
+        self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
+        self._last_answer: dict[int, bytes] = {}  # j -> the newest answer payload j gave
+        self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
+        self._ask_every = float(ask_every)
+        self._hold = bool(hold_when_cut_off)
+        self._latest: bytes | None = None  # the newest prediction payload put, for the queryable
+        self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
         fifo = zenoh.handlers.FifoChannel
@@ -223,6 +271,8 @@ class ZenohTransport:
             self._tel_pub = session.declare_publisher(
                 keys.telemetry(run, agent), congestion_control=block
             )
+            self._latest_key = keys.latest(run, agent)
+            self._queryable = session.declare_queryable(self._latest_key, self._answer)
             self._token = session.liveliness().declare_token(keys.alive(run, agent))
         except zenoh.ZError as e:
             self.close()
@@ -323,7 +373,9 @@ class ZenohTransport:
         if np.shape(predicted) != (self._n,):
             shape = np.shape(predicted)
             raise TransportError(f"prediction of shape {shape}, expected ({self._n},)")
-        self._pub.put(codec.encode_prediction(self._run_id, self._agent, step, predicted))
+        payload = codec.encode_prediction(self._run_id, self._agent, step, predicted)
+        self._latest = payload
+        self._pub.put(payload)
 
     def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
         """Publish a telemetry vector (any length) for the monitor."""
@@ -336,7 +388,7 @@ class ZenohTransport:
         if self._closed:
             raise TransportError("collect on a closed transport")
         self._step = step
-        end = time.monotonic() + self.timeout if deadline is None else deadline
+        start = time.monotonic()
         first, top = self._poll
         pause = 0.0
         waiting = self._neighbours
@@ -344,25 +396,73 @@ class ZenohTransport:
             # liveliness first, then the queues: a message sent just before its sender's exit
             # is still taken
             self._poll_liveliness()
+            self._take_answers()
             now = time.monotonic()
-            waiting = [j for j in waiting if not self._drain(j) and self._expected(j, now)]
-            if not waiting or now >= end:
+            waiting = [j for j in waiting if not self._drain(j) and self._waits_for(j, start, now)]
+            if not waiting or (deadline is not None and now >= deadline):
                 break
-            pause = min(max(pause * 2.0, first), top, end - now)
-            time.sleep(pause)
+            for j in waiting:
+                if now - max(start, self._asked.get(j, -math.inf)) >= self._ask_every:
+                    self._ask(j)
+            pause = min(max(pause * 2.0, first), top)
+            if deadline is not None:
+                pause = min(pause, deadline - now)
+            time.sleep(max(pause, 0.0))
         inbox: Inbox = {}
         for j in self._neighbours:
             pending = self._pending[j]
             values = pending.pop(step, None)
+            c = self._counters[j]
             if values is None:
-                self._counters[j].lost += 1
+                c.lost += 1
+                if deadline is None and j not in self._alive:
+                    self._leave_step(j)  # lost because j is gone (a live but silent j stays)
             else:
-                self._counters[j].received += 1
+                c.received += 1
+                if self._newest.get(j, step) <= step:  # j is not known to be further: in step
+                    self._in_step.add(j)
+                recovered = self._recovered[j]
+                if step in recovered:
+                    c.recovered += 1
+                    recovered.discard(step)
             inbox[j] = values
             for s in [s for s in pending if s < step]:
                 del pending[s]
+            if recovered := self._recovered[j]:
+                recovered.intersection_update(pending)
         self._step = step + 1
         return inbox
+
+    def newest_steps(self, timeout: float = 2.0) -> dict[int, int]:
+        """Ask every live neighbour for its newest prediction; {j: its step} of those that answered
+        within ``timeout`` seconds (a restarted agent learns the current step from this).  The
+        answers are kept as received messages for their step."""
+        end = time.monotonic() + timeout
+        asked_at = -math.inf
+        while True:
+            self._poll_liveliness()
+            self._take_answers()
+            now = time.monotonic()
+            live = [j for j in self._neighbours if j in self._alive]
+            missing = [j for j in live if j not in self._newest]
+            if (live and not missing) or now >= end:
+                return {j: self._newest[j] for j in live if j in self._newest}
+            if now - asked_at >= self._ask_every:
+                for j in missing:
+                    self._ask(j)
+                asked_at = now
+            time.sleep(0.002)
+
+    def start_at(self, step: int) -> None:
+        """The next ``collect`` is for ``step`` (a rejoining agent that does not start at 0):
+        messages are validated against it from now on, and the neighbours' answers to
+        :meth:`newest_steps` are kept for their step if it is near."""
+        self._step = step
+        for pending in self._pending.values():
+            for s in [s for s in pending if s < step]:
+                del pending[s]
+        for j, payload in self._last_answer.items():
+            self._take(j, payload, answer=True)
 
     def counters(self) -> dict[int, LinkCounters]:
         """A snapshot of the per-neighbour counters."""
@@ -401,31 +501,94 @@ class ZenohTransport:
     def _drain(self, j: int) -> bool:
         """Take every queued sample of neighbour j; True if j's current-step message is in."""
         sub = self._subs[j]
-        pending = self._pending[j]
-        c = self._counters[j]
         while (sample := sub.try_recv()) is not None:
-            try:
-                msg = codec.decode_prediction(
-                    sample.payload.to_bytes(),
-                    run=self._run_id,
-                    sender=j,
-                    step=self._step,
-                    window=self._window,
-                    n=self._n,
-                )
-            except CodecError:
-                c.invalid += 1
-                continue
-            if msg.step < self._step or msg.step in pending:
-                c.late += 1
-            else:
-                pending[msg.step] = msg.values
-        return self._step in pending
+            self._take(j, sample.payload.to_bytes(), answer=False)
+        return self._step in self._pending[j]
 
-    def _expected(self, j: int, now: float) -> bool:
+    def _take(self, j: int, payload: bytes, *, answer: bool) -> None:
+        """One payload from j: a sample of its prediction key, or its answer to our query."""
+        c = self._counters[j]
+        try:
+            msg = codec.decode_prediction(
+                payload, run=self._run_id, sender=j, step=self._step, window=2**62, n=self._n
+            )
+        except CodecError:
+            c.invalid += 1
+            return
+        if not answer:  # progress: an answer says where j is, not that j moves on
+            self._heard[j] = time.monotonic()
+        if msg.step > self._newest.get(j, -1):
+            self._newest[j] = msg.step
+        pending = self._pending[j]
+        if abs(msg.step - self._step) > self._window:
+            # too far away to keep; from an in-step neighbour that is not a message we sent
+            # each other, from one out of step it still says where j is
+            if j in self._in_step and not answer:
+                c.invalid += 1
+            elif msg.step < self._step and not answer:
+                c.late += 1
+        elif msg.step < self._step or msg.step in pending:
+            if not answer:  # an answer we asked for is no duplicate the network made
+                c.late += 1
+        else:
+            pending[msg.step] = msg.values
+            if answer:
+                self._recovered[j].add(msg.step)
+
+    def _waits_for(self, j: int, start: float, now: float) -> bool:
+        """Whether collect still waits for j's current-step message (see "out of step")."""
+        if j in self._in_step:
+            return self._reachable(j, now) and now < start + self.timeout
+        newest = self._newest.get(j)
+        if newest is not None and newest >= self._step:
+            return False  # j is at or past this step: its message is not coming
+        return self._reachable(j, now) and now < self._heard[j] + self.timeout
+
+    def _reachable(self, j: int, now: float) -> bool:
         """Whether j's message can still come: j is alive, or vanished less than the grace ago
-        (its token's disappearance can overtake its last messages)."""
-        return j in self._alive or now < self._gone_since.get(j, -math.inf) + self._grace
+        (its token's disappearance can overtake its last messages), or this session is cut off
+        from its router (``hold_when_cut_off``)."""
+        if j in self._alive or now < self._gone_since.get(j, -math.inf) + self._grace:
+            return True
+        return self._hold and not self._session.info.routers_zid()
+
+    def _leave_step(self, j: int) -> None:
+        if j in self._in_step:
+            self._in_step.discard(j)
+            self._newest.pop(j, None)
+
+    def _ask(self, j: int) -> None:
+        """Ask j for its newest prediction; the answer arrives through ``_answers``."""
+        self._asked[j] = time.monotonic()
+        answers = self._answers
+        try:
+            self._session.get(
+                keys.latest(self._run, j),
+                lambda reply: (
+                    answers.append((j, reply.ok.payload.to_bytes()))
+                    if reply.ok is not None
+                    else None
+                ),
+                timeout=max(1.0, 5 * self._ask_every),
+            )
+        except zenoh.ZError:
+            pass  # the session is closing: nothing to ask any more
+
+    def _answer(self, query: zenoh.Query) -> None:
+        """Queryable callback (a Zenoh thread): reply with the newest prediction put, if any."""
+        payload = self._latest
+        if payload is not None:
+            try:
+                query.reply(self._latest_key, payload)
+            except zenoh.ZError:
+                pass  # the querier or this session went away
+
+    def _take_answers(self) -> None:
+        answers = self._answers
+        while answers:
+            j, payload = answers.popleft()
+            self._last_answer[j] = payload
+            self._take(j, payload, answer=True)
 
     def _poll_liveliness(self) -> bool:
         """Apply queued liveliness changes; True if any neighbour's state changed."""
@@ -438,13 +601,22 @@ class ZenohTransport:
             if j not in self._counters:
                 continue
             if sample.kind == zenoh.SampleKind.PUT:
-                changed |= j not in self._alive
+                if j not in self._alive:
+                    changed = True
+                    if j in self._seen:  # back after being gone: out of step until it shows
+                        self._counters[j].back += 1
+                        self._in_step.discard(j)
+                        self._newest.pop(j, None)
+                        self._heard[j] = time.monotonic()
+                        self._ask(j)
                 self._alive.add(j)
+                self._seen.add(j)
                 self._gone_since.pop(j, None)
             else:
                 if j in self._alive:
                     changed = True
                     self._gone_since[j] = time.monotonic()
+                    self._counters[j].gone += 1
                 self._alive.discard(j)
         return changed
 
@@ -456,7 +628,7 @@ class ZenohTransport:
         if self._closed:
             return
         self._closed = True
-        for name in ("_token", "_pub", "_tel_pub", "_live_sub", "_meas_sub"):
+        for name in ("_token", "_queryable", "_pub", "_tel_pub", "_live_sub", "_meas_sub"):
             obj = getattr(self, name, None)
             if obj is not None:
                 _undeclare(obj)
