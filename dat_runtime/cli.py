@@ -352,6 +352,10 @@ def agent(
     expect_monitor: Annotated[
         bool, typer.Option(help="Wait until a monitor subscribes to the telemetry before starting.")
     ] = False,
+    rejoin: Annotated[
+        bool,
+        typer.Option(help="Join a run under way at its current step, with fresh state."),
+    ] = False,
 ) -> None:
     """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh."""
     from dat_runtime.runtime.process import Stopped, agent_main, on_signals
@@ -368,6 +372,7 @@ def agent(
             announce=announce,
             wait_go=wait_go,
             expect_monitor=expect_monitor,
+            rejoin=rejoin,
         )
     except Stopped:
         sys.exit(143)
@@ -481,6 +486,13 @@ def run(
             show_default=False,
         ),
     ] = None,
+    restart: Annotated[
+        str,
+        typer.Option(
+            help="never | on-failure: restart an agent process that dies, to rejoin the run."
+        ),
+    ] = "never",
+    max_restarts: Annotated[int, typer.Option(help="Restarts allowed per agent.")] = 3,
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
@@ -514,7 +526,16 @@ def run(
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     try:
-        res = launch(cfg, params, out, all_stages=all_stages, connect=connect, rerun=rerun)
+        res = launch(
+            cfg,
+            params,
+            out,
+            all_stages=all_stages,
+            connect=connect,
+            rerun=rerun,
+            restart=restart,
+            max_restarts=max_restarts,
+        )
     except Stopped as why:
         err_console.print(
             f"stopped ({why}); every agent and the monitor were shut down",
@@ -540,6 +561,31 @@ def run(
         markup=False,
         highlight=False,
     )
+    _print_faults(summary.get("faults"))
+
+
+def _print_faults(faults: dict | None) -> None:
+    """The launcher's fault summary: agent processes that failed, restarts, rejoins."""
+    if not faults or not faults["agent_failures"]:
+        return
+    t = Table(
+        title=f"faults: {faults['agent_failures']} agent failures, "
+        f"{faults['agent_failures_survived']} survived (restart {faults['restart_policy']})"
+    )
+    cols = ("agent", "exit statuses", "restarts", "rejoined at", "finished", "seen gone/back")
+    for col in cols:
+        t.add_column(col, justify="right")
+    for a in faults["per_agent"]:
+        if a["failures"]:
+            t.add_row(
+                str(a["agent"]),
+                ", ".join(map(str, a["exit_statuses"])),
+                str(a["restarts"]),
+                "" if a["rejoined_at"] is None else f"step {a['rejoined_at']}",
+                "yes" if a["finished"] else "no",
+                f"{a['neighbours_saw_gone']}/{a['neighbours_saw_back']}",
+            )
+    out_console.print(t)
 
 
 @app.command()

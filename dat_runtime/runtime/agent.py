@@ -34,6 +34,7 @@ class AgentResult:
     overruns: int
     steps_per_s: float  # steady rate: from the end of the warm-up (a tenth, at most 100 steps)
     rss_warm_mb: float  # resident memory at the end of the warm-up (Linux; NaN elsewhere)
+    start: int = 0  # the first step run (> 0 for a restarted agent that rejoined)
 
 
 def run_agent(
@@ -44,18 +45,20 @@ def run_agent(
     steps: int,
     stop: threading.Event | None = None,
     telemetry_every: int = 1,
+    start: int = 0,
 ) -> AgentResult:
-    """Run ``steps`` steps (or until ``stop`` is set); returns what was done.
+    """Run steps ``start`` … ``steps − 1`` (or until ``stop`` is set); returns what was done.
 
     Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
-    loop ends for any reason, so the monitor gets every step that was done.
+    loop ends for any reason, so the monitor gets every step that was done.  ``start > 0``: a
+    restarted agent rejoining the run with a fresh ``core`` (``sensor`` already at ``start``).
     """
-    done = 0
-    warmup = min(100, steps // 10)
+    done = start
+    warmup = start + min(100, (steps - start) // 10)
     rss_warm = float("nan")
     t_warm = time.perf_counter()
     batch: list = []
-    first = 0
+    first = start
     delivered = dict.fromkeys(transport.neighbours, 0)  # predictions the algorithm used, per j
 
     def links() -> list[tuple[int, int, int]]:
@@ -63,7 +66,7 @@ def run_agent(
         return [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
 
     try:
-        for m in clock.steps(steps):
+        for m in clock.steps(steps, start):
             if stop is not None and stop.is_set():
                 break
             if m == warmup:
@@ -92,7 +95,9 @@ def run_agent(
             )
     elapsed = time.perf_counter() - t_warm
     rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
-    return AgentResult(done, total(transport.counters()), clock.overruns, rate, rss_warm)
+    return AgentResult(
+        done - start, total(transport.counters()), clock.overruns, rate, rss_warm, start
+    )
 
 
 def rss_mb() -> float:

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 
@@ -21,7 +22,8 @@ class Clock:
 
     overruns: int = 0
 
-    def steps(self, count: int) -> Iterator[int]:
+    def steps(self, count: int, start: int = 0) -> Iterator[int]:
+        """Steps ``start`` … ``count − 1`` (a restarted agent rejoins at ``start``)."""
         raise NotImplementedError
 
     def deadline(self, m: int) -> float | None:
@@ -29,8 +31,8 @@ class Clock:
 
 
 class Lockstep(Clock):
-    def steps(self, count: int) -> Iterator[int]:
-        return iter(range(count))
+    def steps(self, count: int, start: int = 0) -> Iterator[int]:
+        return iter(range(start, count))
 
     def deadline(self, m: int) -> float | None:
         return None
@@ -49,13 +51,17 @@ class Realtime(Clock):
         self._mono_epoch = time.monotonic() + (epoch - time.time())
         self.overruns = 0
 
-    def steps(self, count: int) -> Iterator[int]:
-        for m in range(count):
+    def current(self) -> int:
+        """The step the wall clock is in now (0 before the epoch)."""
+        return max(0, math.floor((time.monotonic() - self._mono_epoch) / self.period))
+
+    def steps(self, count: int, start: int = 0) -> Iterator[int]:
+        for m in range(start, count):
             start = self._mono_epoch + m * self.period
             wait = start - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-            elif m > 0 and -wait > self.period * self.fraction:
+            elif m > start and -wait > self.period * self.fraction:
                 self.overruns += 1
             yield m
 

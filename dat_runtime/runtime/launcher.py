@@ -12,6 +12,16 @@ sequence:
 
 On Ctrl-C, a child's failure or a time-out every child is stopped (SIGTERM, then SIGKILL), so
 nothing is left running.
+
+Supervision (``restart``, like dora's ``restart_policy``): with ``"on-failure"`` an agent process
+that ends with a non-zero status (killed, crashed) while other agents still run is started again,
+at most ``max_restarts`` times per agent, with ``--rejoin``: it joins at the current step with
+fresh state.  Its neighbours meanwhile take it for gone (liveliness) and go on.  With ``"never"`` a
+failed agent stays down, the run goes on without it, and ``run`` reports the failure at the end.
+The launcher adds a ``faults`` section to ``summary.json``: per agent the exit statuses of the
+processes that failed, the restarts, the step the last one rejoined at, whether it finished, and
+how its neighbours' transports saw it (``gone``, ``back``, ``recovered`` and ``lost`` summed over
+the links from it).
 """
 
 from __future__ import annotations
@@ -28,7 +38,7 @@ from pathlib import Path
 
 from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
-from dat_runtime.errors import TransportError
+from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
 __all__ = ["Launch", "launch"]
@@ -49,6 +59,16 @@ class _Child:
             if line == "READY":
                 self.ready.set()
 
+    def result(self) -> dict | None:
+        """The agent's closing ``RESULT <json>`` line, if it printed one."""
+        for line in reversed(self.lines):
+            if line.startswith("RESULT "):
+                try:
+                    return json.loads(line[len("RESULT ") :])
+                except ValueError:
+                    return None
+        return None
+
 
 @dataclass
 class Launch:
@@ -56,6 +76,10 @@ class Launch:
     agents_ok: int
     returncodes: dict[str, int]
     elapsed_s: float
+    faults: dict = field(default_factory=dict)
+
+
+RESTART_POLICIES = ("never", "on-failure")
 
 
 def _python() -> list[str]:
@@ -117,11 +141,18 @@ def launch(
     connect: list[str] | None = None,
     rerun: str = "off",
     extra_env: dict[str, str] | None = None,
+    restart: str = "never",
+    max_restarts: int = 3,
 ) -> Launch:
     """Run the whole thing; returns when the monitor has written the results.
 
     ``connect``: further endpoints every process connects to (a router, a sensor gateway).
+    ``restart``, ``max_restarts``: the supervision policy (module docstring).
     """
+    if restart not in RESTART_POLICIES:
+        raise ConfigError(f"--restart {restart!r}: expected one of {', '.join(RESTART_POLICIES)}")
+    if max_restarts < 0:
+        raise ConfigError(f"--max-restarts {max_restarts}: must be >= 0")
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
@@ -145,42 +176,149 @@ def launch(
         monitor = _spawn("monitor", monitor_args, env)
         children.append(monitor)
         _wait_ready([monitor], ready_timeout)
-        agents = []
+        agent_args = {}
         for i in range(n_agents):
             args = ["agent", str(run_cfg), "--id", str(i), "--listen", agent_ep[i]]
-            args += ["--announce", "--wait-go", "--expect-monitor", *extra]
+            args += ["--announce", "--expect-monitor", *extra]
             # a direct peer link to the monitor and to every neighbour j < i
             for ep in [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]:
                 args += ["--connect", ep]
-            agents.append(_spawn(f"agent {i}", args, env))
-        children.extend(agents)
-        _wait_ready(agents, ready_timeout)
+            agent_args[i] = args
+        agents = {i: _spawn(f"agent {i}", [*agent_args[i], "--wait-go"], env) for i in agent_args}
+        children.extend(agents.values())
+        _wait_ready(list(agents.values()), ready_timeout)
         epoch = time.time() + 0.2
-        for a in agents:
+        for a in agents.values():
             assert a.proc.stdin is not None
             a.proc.stdin.write(f"GO {epoch!r}\n")
             a.proc.stdin.flush()
-        codes: dict[str, int] = {}
         # a lockstep run takes at most steps × timeout when every message is late; a realtime one
         # steps × period; beyond that something hangs
         rt = cfg.runtime
         per_step = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
         limit = 120.0 + cfg.run.steps * per_step
-        end = time.monotonic() + limit
-        for a in agents:
-            try:
-                codes[a.name] = a.proc.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                raise TransportError(f"{a.name} did not finish within {limit:.0f} s") from None
-        failed = [n for n, c in codes.items() if c != 0]
+        rejoin = ["--rejoin", "--set", f"runtime.start_at={epoch!r}"]
+        history = {i: _History() for i in agents}
+        codes = _supervise(
+            agents,
+            history,
+            lambda i: _spawn(f"agent {i}", [*agent_args[i], *rejoin], env),
+            children,
+            restart=restart,
+            max_restarts=max_restarts,
+            limit=limit,
+        )
+        failed = [f"agent {i}" for i, c in codes.items() if c != 0]
         try:
-            codes["monitor"] = monitor.proc.wait(timeout=60 + rt.timeout_s)
+            monitor_code = monitor.proc.wait(timeout=60 + rt.timeout_s)
         except subprocess.TimeoutExpired:
             raise TransportError("the monitor did not finish after the agents") from None
-        if codes["monitor"] != 0:
-            raise TransportError(f"the monitor exited with status {codes['monitor']}")
+        if monitor_code != 0:
+            raise TransportError(f"the monitor exited with status {monitor_code}")
+        faults = _fault_summary(restart, max_restarts, codes, history, agents)
+        _add_to_summary(out, faults)
+        returncodes = {f"agent {i}": c for i, c in codes.items()} | {"monitor": monitor_code}
         if failed:
-            raise TransportError(f"{', '.join(failed)} failed (exit status {codes[failed[0]]})")
-        return Launch(out, n_agents - len(failed), codes, time.monotonic() - t0)
+            raise TransportError(
+                f"{', '.join(failed)} failed (exit status {returncodes[failed[0]]}); "
+                f"the results in {out}/ hold the rest of the run"
+            )
+        return Launch(out, n_agents - len(failed), returncodes, time.monotonic() - t0, faults)
     finally:
         _stop_all(children)
+
+
+@dataclass
+class _History:
+    """What happened to one agent's processes."""
+
+    exits: list[int] = field(default_factory=list)  # statuses of the processes that failed
+    restarts: int = 0
+
+
+def _supervise(
+    agents: dict[int, _Child],
+    history: dict[int, _History],
+    respawn,
+    children: list[_Child],
+    *,
+    restart: str,
+    max_restarts: int,
+    limit: float,
+) -> dict[int, int]:
+    """Wait for every agent to end, restarting failed ones per the policy; {agent: last status}."""
+    end = time.monotonic() + limit
+    codes: dict[int, int] = {}
+    while len(codes) < len(agents):
+        for i, child in list(agents.items()):
+            if i in codes or (rc := child.proc.poll()) is None:
+                continue
+            if rc == 0:
+                codes[i] = 0
+                continue
+            h = history[i]
+            h.exits.append(rc)
+            others = any(j not in codes and agents[j].proc.poll() is None for j in agents if j != i)
+            if restart == "on-failure" and h.restarts < max_restarts and others:
+                h.restarts += 1
+                sys.stderr.write(
+                    f"launcher: agent {i} ended with status {rc}; restart {h.restarts} of "
+                    f"{max_restarts}\n"
+                )
+                agents[i] = respawn(i)
+                children.append(agents[i])
+            else:
+                codes[i] = rc
+        if time.monotonic() > end:
+            raise TransportError(f"the agents did not finish within {limit:.0f} s")
+        time.sleep(0.02)
+    return codes
+
+
+def _fault_summary(
+    restart: str,
+    max_restarts: int,
+    codes: dict[int, int],
+    history: dict[int, _History],
+    agents: dict[int, _Child],
+) -> dict:
+    results = {i: agents[i].result() or {} for i in history}
+    per_agent = []
+    for i in sorted(history):
+        h = history[i]
+        # how the neighbours' transports saw agent i (those that finished and reported)
+        seen = [r["links"][str(i)] for r in results.values() if str(i) in r.get("links", {})]
+        per_agent.append(
+            {
+                "agent": i,
+                "failures": len(h.exits),
+                "exit_statuses": h.exits,
+                "restarts": h.restarts,
+                "rejoined_at": results[i].get("start") if h.restarts else None,
+                "finished": codes[i] == 0,
+                "steps_run_by_last_process": results[i].get("steps"),
+                **{
+                    f"neighbours_saw_{k}": sum(c[k] for c in seen)
+                    for k in ("gone", "back", "recovered", "lost")
+                },
+            }
+        )
+    seen = sum(a["failures"] for a in per_agent)
+    survived = sum(a["failures"] for a in per_agent if a["finished"])
+    return {
+        "restart_policy": restart,
+        "max_restarts": max_restarts,
+        "agent_failures": seen,
+        "agent_failures_survived": survived,
+        "per_agent": per_agent,
+    }
+
+
+def _add_to_summary(out: Path, faults: dict) -> None:
+    path = out / "summary.json"
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return  # the monitor wrote nothing: there is nothing to add to
+    summary["faults"] = faults
+    path.write_text(json.dumps(summary, indent=2) + "\n")

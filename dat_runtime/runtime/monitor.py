@@ -127,7 +127,8 @@ class TraceAssembler:
         """
         reported = np.flatnonzero(self.have.any(axis=1))
         upto = int(reported[-1]) + 1 if reported.size else 0
-        k = max(self.complete_upto(), 0)
+        every = np.flatnonzero(self.have[:upto].all(axis=1))  # a restarted agent leaves a gap
+        k = int(every[-1]) if every.size else 0
         final = results.final_figures(
             self.params, self.theory, self.stages[k : k + 1, :, -1], self.r[k : k + 1], k
         )

@@ -11,6 +11,7 @@ monitor still writes what it has.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -147,8 +148,19 @@ def agent_main(
     wait_go: bool = False,
     expect_monitor: bool = False,
     mode: Mode = Mode.FULL,
+    rejoin: bool = False,
 ) -> AgentResult:
-    """Run one agent to the end of the run (or until a signal); returns what it did."""
+    """Run one agent to the end of the run (or until a signal); returns what it did.
+
+    ``rejoin``: this is a restarted agent joining a run under way.  It starts with fresh state (the
+    configured initial values) at the current step, learnt from its neighbours' newest predictions
+    (lockstep) or from the common start time (realtime), out of step with every neighbour until
+    their messages line up (see :mod:`dat_runtime.transport.zenoh_transport`).
+
+    With ``announce``, the last line on stdout is ``RESULT <json>``: the first step and the steps
+    run, the link counters summed over the neighbours and per neighbour (``links``; the launcher's
+    fault summary reads it).
+    """
     if not 0 <= agent_id < params.n_agents:
         raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")
     rt = cfg.runtime
@@ -164,15 +176,23 @@ def agent_main(
         timeout=rt.timeout_s,
         measurements=external,
         hold_when_cut_off=net.mode == "client",
+        rejoin=rejoin,
     )
     feed = _ExternalFeed(transport) if external else None
     try:
-        transport.wait_ready(rt.ready_timeout_s)
+        start = 0
+        if rejoin:
+            epoch = None if rt.clock == "lockstep" else rt.start_at
+            clock = _clock(rt, epoch)
+            start = _rejoin_step(transport, rt, clock, cfg.run.steps)
+        else:
+            transport.wait_ready(rt.ready_timeout_s)
         if expect_monitor:
             transport.wait_telemetry_ready(rt.ready_timeout_s)
         if announce:
             _announce("READY")
-        epoch = _wait_go() if wait_go else None
+        if not rejoin:
+            clock = _clock(rt, _wait_go() if wait_go else None)
         burst = rt.burst and GilbertElliott(**rt.burst.model_dump())
         shim = FaultShim(
             transport,
@@ -182,15 +202,23 @@ def agent_main(
             latency=rt.latency,
             burst=burst,
         )
-        sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
-        return run_agent(
+        if feed is not None:
+            sensor = feed
+        else:
+            sensor = SimulatedSensor(params, agent_id, cfg.run.seed)
+            for m in range(start):  # the simulated world went on while this agent was down
+                sensor.read(m)
+                sensor.advance(m)
+        result = run_agent(
             AgentCore(params, agent_id, mode, kalman=rt.kalman),
             shim,
-            _clock(rt, epoch),
+            clock,
             sensor,
             cfg.run.steps,
             telemetry_every=rt.telemetry_every,
+            start=start,
         )
+        links = {str(j): c.as_dict() for j, c in shim.counters().items()}
     finally:
         transport.close()
         if feed is not None:
@@ -199,6 +227,27 @@ def agent_main(
                 f"agent {agent_id}: external measurements received {ext.received}, "
                 f"stale {ext.stale}, invalid {transport.measurement_invalid}"
             )
+    if announce:
+        report = {"agent": agent_id, "start": result.start, "steps": result.steps_done}
+        _announce("RESULT " + json.dumps(report | result.counters.as_dict() | {"links": links}))
+    return result
+
+
+def _rejoin_step(transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int):
+    """The step a restarted agent starts at: the newest step its neighbours have published
+    (lockstep), or the step the common clock is in (realtime)."""
+    transport.wait_ready(rt.ready_timeout_s, any_neighbour=True)
+    if isinstance(clock, Realtime):
+        start = clock.current() + 1
+    else:
+        newest = transport.newest_steps(min(5.0, rt.ready_timeout_s))
+        if not newest:
+            raise TransportError("rejoin: no neighbour told its step")
+        start = max(newest.values())
+    start = min(start, steps)
+    transport.start_at(start)
+    _say(f"agent {transport.agent}: rejoining at step {start} with fresh state")
+    return start
 
 
 def monitor_main(

@@ -334,8 +334,10 @@ class ZenohTransport:
 
     # -- start barrier ---------------------------------------------------------------------------
 
-    def wait_ready(self, timeout: float = 10.0) -> None:
-        """Block until every neighbour is alive and the publisher has matching subscribers.
+    def wait_ready(self, timeout: float = 10.0, *, any_neighbour: bool = False) -> None:
+        """Block until every neighbour (``any_neighbour``: at least one, as for a restarted
+        agent whose other neighbours may be down too) is alive and the publisher has matching
+        subscribers.
 
         Raises TransportError on timeout, naming the missing neighbours.
         """
@@ -344,7 +346,8 @@ class ZenohTransport:
             self._poll_liveliness()
             missing = [j for j in self._neighbours if j not in self._alive]
             matching = not self._neighbours or self._pub.matching_status.matching
-            if not missing and matching:
+            enough = len(missing) < len(self._neighbours) if any_neighbour else not missing
+            if enough and matching:
                 return
             if time.monotonic() >= end:
                 raise TransportError(
