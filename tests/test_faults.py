@@ -13,12 +13,14 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from dat_runtime.core import theory
+from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
 from .conftest import paper
 
@@ -146,3 +148,100 @@ def test_killed_agent_is_restarted_rejoins_and_converges(tmp_path: Path) -> None
     )
     assert error[start] > 5 * bound
     assert error[-200:].mean() < bound
+
+
+def _step_of(line: str) -> int:
+    """The step of a monitor progress line ``step K/T ...`` (−1 for another line)."""
+    head = line.split("/", 1)[0]
+    return int(head[5:]) if head.startswith("step ") and head[5:].isdigit() else -1
+
+
+def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int):
+    """A Python router, the monitor and the paper example's 4 agents in client mode on loopback;
+    the router is SIGKILLed once the monitor's progress shows step ``outage_at``, and started again
+    on the same port.  Returns (summary, trace x, agents' RESULT reports, router restart time)."""
+    (port,) = free_tcp_ports(1)
+    ep = loopback(port)
+    common = ["--zenoh-mode", "client", "--connect", ep, "--set", f"runtime.run='{name}'"]
+    for s in sets:
+        common += ["--set", s]
+    out = tmp_path / name
+    procs: list[subprocess.Popen] = []
+    try:
+        router = _cli("router", "--listen", ep, "--announce")
+        procs.append(router)
+        assert router.stdout.readline().strip() == "READY"
+        monitor = _cli("monitor", *common, "--out", str(out), "--announce")
+        procs.append(monitor)
+        assert monitor.stdout.readline().strip() == "READY"
+        progress = _Lines(monitor.stderr)
+        agents = [
+            _cli("agent", "--id", str(i), *common, "--expect-monitor", "--announce")
+            for i in range(4)
+        ]
+        procs.extend(agents)
+        assert progress.wait_for(lambda x: _step_of(x) >= outage_at, 240), progress.text()
+        router.kill()
+        router.wait()
+        t_down = time.monotonic()
+        router = _cli("router", "--listen", ep, "--announce")
+        procs.append(router)
+        assert router.stdout.readline().strip() == "READY"
+        restart_s = time.monotonic() - t_down
+        reports = []
+        for a in agents:
+            stdout, stderr = a.communicate(timeout=300)
+            assert a.returncode == 0, stderr
+            reports.append(json.loads(stdout.strip().splitlines()[-1].removeprefix("RESULT ")))
+        assert monitor.wait(timeout=120) == 0, progress.text()
+    finally:
+        for p in procs:
+            _stop(p)
+    summary = json.loads((out / "summary.json").read_text())
+    x = pq.read_table(out / "trace.parquet").column("x").to_numpy()
+    return summary, x.reshape(summary["steps_recorded"], 4), reports, restart_s
+
+
+def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
+    """Every agent reaches the others through one router; it is killed and restarted mid-run.
+    The agents, cut off, hold; the clients reconnect; the run resumes and finishes, every link
+    saw the outage (gone, back) and lost only a few steps' messages around it."""
+    steps = 3000
+    summary, x, reports, restart_s = _router_run(
+        tmp_path, "rrlock", ["run.steps=3000", "run.seed=4"], 300
+    )
+    print("router down", round(restart_s, 2), "s; agents", reports)
+    assert summary["steps_recorded"] == steps
+    for rep in reports:
+        assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
+        for link in rep["links"].values():
+            assert link["back"] >= 1 and link["lost"] < steps / 20, rep  # lockstep resumed
+    assert np.isfinite(x[-1]).all()
+
+
+def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -> None:
+    """The same outage under the realtime clock: steps go on by the wall clock, so the messages of
+    the outage are lost, counted, and the exchange resumes after the clients reconnect."""
+    period_ms, steps = 20, 750
+    start_at = time.time() + 12.0  # the common epoch of agents started by hand
+    summary, x, reports, restart_s = _router_run(
+        tmp_path,
+        "rrreal",
+        [
+            f"run.steps={steps}",
+            "runtime.clock='realtime'",
+            f"runtime.period_ms={period_ms}",
+            f"runtime.start_at={start_at!r}",
+        ],
+        150,
+    )
+    print("router down", round(restart_s, 2), "s; agents", reports)
+    assert summary["steps_recorded"] == steps
+    outage_steps = restart_s * 1000 / period_ms  # at least this long without a router
+    for rep in reports:
+        degree = len(rep["links"])
+        assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
+        assert rep["lost"] >= degree * 0.5 * outage_steps, rep  # the outage, counted as lost
+        for link in rep["links"].values():
+            assert link["received"] > steps / 2, rep  # and the exchange came back
+    assert np.isfinite(x[-1]).all()

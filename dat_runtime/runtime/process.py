@@ -272,6 +272,11 @@ def monitor_main(
     keys.validate_run(rt.run)
     steps = cfg.run.steps
     asm = TraceAssembler(params, steps)
+
+    def cut_off(session: zenoh.Session) -> bool:
+        # a client without its router sees every agent vanish (a router restart): not the end
+        return net.mode == "client" and not session.info.routers_zid()
+
     run_id = codec.run_id(rt.run)
     feed: _DashboardFeed | None = None
     session = zenoh.open(net.zenoh_config(rt.lease_ms))
@@ -314,7 +319,7 @@ def monitor_main(
                 now = time.monotonic()
                 if got:
                     last_data = now
-                elif seen and not alive and now - last_data > 3.0:
+                elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
                     break  # every agent that was here is gone, and nothing more is arriving
                 elif now - last_data > idle_timeout_s:
                     break

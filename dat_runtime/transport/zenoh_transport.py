@@ -44,11 +44,11 @@ So after an outage the agents that ran ahead wait, and those behind run up to th
 waiting for messages that were never delivered; then all are in step again.  The rule for
 *in-step* neighbours is unchanged, so messages for future steps that arrive out of order are still
 kept and their step still waited for.  Each agent answers queries on ``keys.latest`` with its
-newest prediction payload; i asks j when j comes back and every ``ask_every`` seconds while it
-waits for j, so a message put while a route was down (a reconnection, a restarted router) is
-recovered (counted ``recovered``) and a neighbour's step is learnt even when it sends nothing new
-because it waits for i.  ``newest_steps()`` asks every neighbour at once: how a restarted agent
-learns the current step.
+newest prediction payloads (the last 4); i asks j when j comes back and every ``ask_every``
+seconds while it waits for j, so a message put while a route was down (a reconnection, a restarted
+router) is recovered (counted ``recovered``) and a neighbour's step is learnt even when it sends
+nothing new because it waits for i.  ``newest_steps()`` asks every neighbour at once: how a
+restarted agent learns the current step.
 
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
 session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
@@ -248,7 +248,9 @@ class ZenohTransport:
         self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
-        self._latest: bytes | None = None  # the newest prediction payload put, for the queryable
+        # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
+        # behind also gets the message for its step (both may have been put during an outage)
+        self._latest: deque[bytes] = deque(maxlen=4)
         self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
@@ -377,7 +379,7 @@ class ZenohTransport:
             shape = np.shape(predicted)
             raise TransportError(f"prediction of shape {shape}, expected ({self._n},)")
         payload = codec.encode_prediction(self._run_id, self._agent, step, predicted)
-        self._latest = payload
+        self._latest.append(payload)
         self._pub.put(payload)
 
     def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
@@ -572,19 +574,19 @@ class ZenohTransport:
                     if reply.ok is not None
                     else None
                 ),
+                consolidation=zenoh.ConsolidationMode.NONE,  # every payload, not the newest
                 timeout=max(1.0, 5 * self._ask_every),
             )
         except zenoh.ZError:
             pass  # the session is closing: nothing to ask any more
 
     def _answer(self, query: zenoh.Query) -> None:
-        """Queryable callback (a Zenoh thread): reply with the newest prediction put, if any."""
-        payload = self._latest
-        if payload is not None:
-            try:
+        """Queryable callback (a Zenoh thread): reply with the newest predictions put, if any."""
+        try:
+            for payload in list(self._latest):
                 query.reply(self._latest_key, payload)
-            except zenoh.ZError:
-                pass  # the querier or this session went away
+        except zenoh.ZError:
+            pass  # the querier or this session went away
 
     def _take_answers(self) -> None:
         answers = self._answers
