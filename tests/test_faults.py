@@ -204,8 +204,11 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int):
 
 def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     """Every agent reaches the others through one router; it is killed and restarted mid-run.
-    The agents, cut off, hold; the clients reconnect; the run resumes and finishes, every link
-    saw the outage (gone, back) and lost only a few steps' messages around it."""
+    The agents, cut off, hold; the clients reconnect; the run resumes where it stopped, the
+    messages put during the outage are recovered from the neighbours, and so wherever telemetry
+    reached the monitor the trace is still the simulator's."""
+    from dat_runtime.sim import simulate
+
     steps = 3000
     summary, x, reports, restart_s = _router_run(
         tmp_path, "rrlock", ["run.steps=3000", "run.seed=4"], 300
@@ -214,9 +217,12 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     assert summary["steps_recorded"] == steps
     for rep in reports:
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
-        for link in rep["links"].values():
-            assert link["back"] >= 1 and link["lost"] < steps / 20, rep  # lockstep resumed
-    assert np.isfinite(x[-1]).all()
+        assert rep["lost"] == 0, rep  # nothing given up on: the run paused and resumed
+    sim = simulate(paper(), trials=1, steps=steps, seed=4).x[:, 0]
+    have = np.isfinite(x)
+    print("telemetry records missing (put during the outage):", int((~have).sum()))
+    assert have[-1].all() and have.mean() > 0.9
+    np.testing.assert_allclose(x[have], sim[have], atol=1e-9, rtol=0)
 
 
 def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -> None:

@@ -53,7 +53,8 @@ restarted agent learns the current step.
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
 session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
 because *this* agent is cut off, e.g. the router restarts or this host's link is down) and is
-waited for as if it were live and silent.  In peer mode a vanished token cannot be told apart from
+waited for as if it were live and silent, also during 1 s after the router is back (the tokens
+come back a moment after it).  In peer mode a vanished token cannot be told apart from
 a lost link, so there it always means gone.
 
 Back-pressure: samples wait in bounded FIFO channels (``capacity`` per neighbour) until the next
@@ -248,6 +249,8 @@ class ZenohTransport:
         self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
+        self._cut_off_at = -math.inf  # when this session was last seen without a router
+        self._reconnect_grace = 1.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
         # behind also gets the message for its step (both may have been put during an outage)
         self._latest: deque[bytes] = deque(maxlen=4)
@@ -555,7 +558,13 @@ class ZenohTransport:
         from its router (``hold_when_cut_off``)."""
         if j in self._alive or now < self._gone_since.get(j, -math.inf) + self._grace:
             return True
-        return self._hold and not self._session.info.routers_zid()
+        if not self._hold:
+            return False
+        if not self._session.info.routers_zid():
+            self._cut_off_at = now
+            return True
+        # just reconnected: the neighbours' tokens come back a moment after the router does
+        return now < self._cut_off_at + self._reconnect_grace
 
     def _leave_step(self, j: int) -> None:
         if j in self._in_step:
@@ -622,6 +631,8 @@ class ZenohTransport:
                     changed = True
                     self._gone_since[j] = time.monotonic()
                     self._counters[j].gone += 1
+                    if self._hold and not self._session.info.routers_zid():
+                        self._cut_off_at = self._gone_since[j]
                 self._alive.discard(j)
         return changed
 
