@@ -1,8 +1,8 @@
 """Several hosts on one machine: network namespaces joined by a bridge, a router host, four agent
 hosts and a monitor host, each with its own address.  The paper example runs across them through
-the router (agents and monitor in Zenoh client mode), and the trace equals the simulator's.
-
-(A link-cut test is not here yet: after a partition heals, a run sometimes crawls, see the notes.)
+the router (agents and monitor in Zenoh client mode), and the trace equals the simulator's.  Then
+one agent host's link is cut mid-run and restored: the run finishes, the outage shows as lost
+messages, and the agents that stayed up miss no step.
 
 Needs root and ``ip`` (iproute2); the namespaces and every process are removed afterwards, also when
 the test fails.  The addresses exist only inside the namespaces this test creates.
@@ -130,3 +130,79 @@ def test_paper_example_across_six_hosts_equals_the_simulator(
     x = t.column("x").to_numpy().reshape(300, 4)
     sim = simulate(paper(), trials=1, steps=300, seed=12)
     np.testing.assert_allclose(x, sim.x[:, 0], atol=1e-9, rtol=0)
+
+
+def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
+    hosts: dict[str, str], tmp_path: Path
+) -> None:
+    """Agent host a2's link goes down mid-run for longer than the session lease, then comes back.
+
+    Its neighbours take a2 for gone after the lease and go on; a2, cut off from the router, holds;
+    after the link is back a2 reconnects, is behind, and runs up to the others without waiting
+    for the messages of the outage while they wait for it (the lockstep resynchronisation of
+    transport.zenoh_transport).  Before that rule the two sides could wait out the 10 s timeout on
+    each other at every step after the partition healed.
+    """
+    import json
+    import threading
+    import time
+
+    router_ep = f"tcp/{SUBNET}.{HOSTS['router']}:7447"
+    out = tmp_path / "outage"
+    steps = 3000
+    common = [
+        "--zenoh-mode",
+        "client",
+        "--connect",
+        router_ep,
+        "--set",
+        f"run.steps={steps}",
+        "--set",
+        "run.seed=5",
+    ]
+    procs: list[subprocess.Popen[str]] = []
+    progressing = threading.Event()
+    try:
+        router = _start(hosts["router"], "router", "--listen", router_ep, "--announce")
+        procs.append(router)
+        assert router.stdout.readline().strip() == "READY", router.stderr.read()
+        monitor = _start(hosts["monitor"], "monitor", *common, "--out", str(out), "--announce")
+        procs.append(monitor)
+        assert monitor.stdout.readline().strip() == "READY", monitor.stderr.read()
+
+        def watch() -> None:
+            for line in monitor.stderr:
+                if line.startswith("step "):
+                    progressing.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+        agents = [
+            _start(hosts[f"a{i}"], "agent", "--id", str(i), *common, "--expect-monitor")
+            for i in range(4)
+        ]
+        procs.extend(agents)
+        assert progressing.wait(120), "the run did not start"
+        _ip("-n", hosts["a2"], "link", "set", "eth0", "down")
+        time.sleep(6.0)  # longer than the 3 s lease: a2 is gone for its neighbours
+        _ip("-n", hosts["a2"], "link", "set", "eth0", "up")
+        for a in agents:
+            assert a.wait(timeout=240) == 0, a.stderr.read()
+        assert monitor.wait(timeout=120) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    summary = json.loads((out / "summary.json").read_text())
+    lost = summary["network"]["per_agent"]["lost"]
+    print(f"outage: lost per agent {lost}, steps recorded {summary['steps_recorded']}")
+    assert lost[1] > 0 and lost[3] > 0  # a2's neighbours counted its outage as lost messages
+    assert lost[0] == 0  # agent 0's only neighbour, agent 1, stayed up
+    assert summary["steps_recorded"] == steps
+    x = pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
+    for i in (0, 1, 3):  # the agents that stayed up are in every step
+        assert np.isfinite(x[:, i]).all(), i
