@@ -316,6 +316,61 @@ def test_closed_neighbour_is_gone_at_once(agents) -> None:
     assert a.alive() == frozenset()
 
 
+def test_a_restarted_neighbour_rejoins_and_both_get_back_in_step(agents) -> None:
+    """Agent 1 closes (gone) while agent 0 runs on alone to step 20; a new agent-1 transport
+    rejoins, learns from agent 0's answer that it is at step 20, and starts at step 5: the steps
+    agent 0 is past are not waited for (the timeout is 30 s), the last four come from agent 0's
+    answer (recovered), and agent 0 waits for the returning agent only once it is at its step;
+    then both are in step again."""
+    graph, n, run = _path(2), 3, "rejoin"
+    ts, ports = agents(graph, run, n=n, only=[0], timeout=30.0)
+    a = ts[0]
+
+    def agent1(**kw) -> ZenohTransport:
+        return ZenohTransport.open(
+            _agent_config(1, graph, ports),
+            run=run,
+            agent=1,
+            neighbours=[0],
+            n=n,
+            timeout=30.0,
+            **kw,
+        )
+
+    with agent1() as b:
+        a.wait_ready(10)
+        b.wait_ready(10)
+        for m in range(3):
+            a.publish(m, _value(0, m, n))
+            b.publish(m, _value(1, m, n))
+            assert a.collect(m)[1].tobytes() == _value(1, m, n).tobytes()
+            assert b.collect(m)[0].tobytes() == _value(0, m, n).tobytes()
+    for m in range(3, 21):  # agent 1 is gone: not waited for
+        a.publish(m, _value(0, m, n))
+        assert a.collect(m) == {1: None}
+    with agent1(rejoin=True) as b:
+        b.wait_ready(10, any_neighbour=True)
+        assert b.newest_steps(5.0) == {0: 20}
+        b.start_at(5)
+        for m in range(5, 21):
+            b.publish(m, _value(1, m, n))
+            got = b.collect(m)[0]
+            assert (got is None) if m < 17 else (got.tobytes() == _value(0, m, n).tobytes()), m
+        b.publish(21, _value(1, 21, n))
+        a.publish(21, _value(0, 21, n))
+        assert a.collect(21)[1].tobytes() == _value(1, 21, n).tobytes()
+        assert b.collect(21)[0].tobytes() == _value(0, 21, n).tobytes()
+        for m in (22, 23):  # in step again: an ordinary exchange
+            a.publish(m, _value(0, m, n))
+            b.publish(m, _value(1, m, n))
+            assert a.collect(m)[1].tobytes() == _value(1, m, n).tobytes()
+            assert b.collect(m)[0].tobytes() == _value(0, m, n).tobytes()
+        cb = b.counters()[0]
+        assert (cb.lost, cb.recovered, cb.received) == (12, 4, 7)
+    ca = a.counters()[1]
+    assert (ca.gone, ca.back, ca.received, ca.lost) == (1, 1, 6, 18)
+
+
 def test_wait_ready_names_the_missing_neighbours(agents) -> None:
     ts, _ = agents(_path(3), "lonely", only=[1])
     with pytest.raises(TransportError, match=r"\[0, 2\]"):

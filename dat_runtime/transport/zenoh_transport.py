@@ -245,7 +245,7 @@ class ZenohTransport:
         self._asked: dict[int, float] = {}  # j -> when j was last asked for its newest prediction
         self._seen: set[int] = set()  # neighbours whose token was seen at least once
         self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
-        self._last_answer: dict[int, bytes] = {}  # j -> the newest answer payload j gave
+        self._last_answer: dict[int, deque[bytes]] = {}  # j -> the newest answers j gave
         self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
@@ -469,8 +469,9 @@ class ZenohTransport:
         for pending in self._pending.values():
             for s in [s for s in pending if s < step]:
                 del pending[s]
-        for j, payload in self._last_answer.items():
-            self._take(j, payload, answer=True)
+        for j, payloads in self._last_answer.items():
+            for payload in payloads:
+                self._take(j, payload, answer=True)
 
     def counters(self) -> dict[int, LinkCounters]:
         """A snapshot of the per-neighbour counters."""
@@ -601,7 +602,7 @@ class ZenohTransport:
         answers = self._answers
         while answers:
             j, payload = answers.popleft()
-            self._last_answer[j] = payload
+            self._last_answer.setdefault(j, deque(maxlen=4)).append(payload)
             self._take(j, payload, answer=True)
 
     def _poll_liveliness(self) -> bool:
