@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from dat_runtime.core import theory
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
@@ -83,14 +84,24 @@ def _cli(*args: str) -> subprocess.Popen:
     )
 
 
-def test_killed_agent_is_restarted_rejoins_and_converges(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("clock", "steps"), [("lockstep", 5000), ("realtime", 2500)], ids=["lockstep", "realtime"]
+)
+def test_killed_agent_is_restarted_rejoins_and_converges(
+    tmp_path: Path, clock: str, steps: int
+) -> None:
     """SIGKILL agent 2 of the paper example (path 0-1-2-3) once the run is under way: its
     neighbours take it for gone and go on, the supervisor restarts it, it rejoins at the current
-    step with fresh state and its error comes back under the bound of theor:conv."""
-    steps, victim = 5000, 2
+    step (lockstep: its neighbours' newest step; realtime: the common clock's) with fresh state and
+    its error comes back under the bound of theor:conv."""
+    victim = 2
     out = tmp_path / "crash"
     run = _cli(
         "run",
+        "--clock",
+        clock,
+        "--period-ms",
+        "10",
         "--steps",
         str(steps),
         "--seed",
@@ -121,8 +132,9 @@ def test_killed_agent_is_restarted_rejoins_and_converges(tmp_path: Path) -> None
     print("faults", json.dumps(a))
     assert (a["failures"], a["exit_statuses"], a["restarts"], a["finished"]) == (1, [-9], 1, True)
     assert faults["agent_failures"] == faults["agent_failures_survived"] == 1
-    # both neighbours (1 and 3) saw it go and come back
-    assert a["neighbours_saw_gone"] >= 2 and a["neighbours_saw_back"] >= 2
+    # both neighbours (1 and 3) saw it go; at least one saw it come back (agent 3, a leaf with no
+    # other neighbour, may run on alone to the end before the restart)
+    assert a["neighbours_saw_gone"] >= 2 and a["neighbours_saw_back"] >= 1
     assert "survived" in stdout and "rejoined" in stdout
     start = a["rejoined_at"]
     assert 0 < start < steps - 300, start  # it really rejoined mid-run, with room to converge

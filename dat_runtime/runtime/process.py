@@ -154,8 +154,8 @@ def agent_main(
 
     ``rejoin``: this is a restarted agent joining a run under way.  It starts with fresh state (the
     configured initial values) at the current step, learnt from its neighbours' newest predictions
-    (lockstep) or from the common start time (realtime), out of step with every neighbour until
-    their messages line up (see :mod:`dat_runtime.transport.zenoh_transport`).
+    (lockstep: the earliest of them) or from the common start time (realtime), out of step with
+    every neighbour until their messages line up (see :mod:`dat_runtime.transport.zenoh_transport`).
 
     With ``announce``, the last line on stdout is ``RESULT <json>``: the first step and the steps
     run, the link counters summed over the neighbours and per neighbour (``links``; the launcher's
@@ -234,8 +234,8 @@ def agent_main(
 
 
 def _rejoin_step(transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int):
-    """The step a restarted agent starts at: the newest step its neighbours have published
-    (lockstep), or the step the common clock is in (realtime)."""
+    """The step a restarted agent starts at: the earliest of its neighbours' newest published steps
+    (lockstep), or the step after the one the common clock is in (realtime)."""
     transport.wait_ready(rt.ready_timeout_s, any_neighbour=True)
     if isinstance(clock, Realtime):
         start = clock.current() + 1
@@ -243,7 +243,9 @@ def _rejoin_step(transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Cl
         newest = transport.newest_steps(min(5.0, rt.ready_timeout_s))
         if not newest:
             raise TransportError("rejoin: no neighbour told its step")
-        start = max(newest.values())
+        # the earliest: the neighbours may have drifted apart while this agent was down (a leaf
+        # on its far side ran on alone); the ones ahead then wait for it while it catches up
+        start = min(newest.values())
     start = min(start, steps)
     transport.start_at(start)
     _say(f"agent {transport.agent}: rejoining at step {start} with fresh state")
