@@ -497,7 +497,7 @@ def run(
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
     from dat_runtime import results
-    from dat_runtime.runtime.launcher import launch
+    from dat_runtime.runtime.launcher import check_policy, launch
     from dat_runtime.runtime.process import Stopped, on_signals
 
     on_signals()
@@ -523,6 +523,7 @@ def run(
     from dat_runtime.dashboard.sink import parse_target
 
     parse_target(rerun)  # refuse a bad --rerun before anything starts
+    check_policy(restart, max_restarts)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     try:

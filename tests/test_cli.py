@@ -141,6 +141,8 @@ def test_simulate_modes_and_default_out_dir(tmp_path: Path) -> None:
             ["simulate", "--steps", "3", "--out", "/proc/no/such"],
             "error: --out /proc/no/such: cannot",
         ),
+        (["run", "--restart", "always"], "error: --restart 'always': expected one of never, "),
+        (["run", "--max-restarts", "-1"], "error: --max-restarts -1: must be >= 0"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_no_traceback(args: list[str], message: str) -> None:

@@ -41,7 +41,7 @@ from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
-__all__ = ["Launch", "launch"]
+__all__ = ["RESTART_POLICIES", "Launch", "check_policy", "launch"]
 
 
 @dataclass
@@ -80,6 +80,14 @@ class Launch:
 
 
 RESTART_POLICIES = ("never", "on-failure")
+
+
+def check_policy(restart: str, max_restarts: int) -> None:
+    """Raise ConfigError for a restart policy ``launch`` does not know."""
+    if restart not in RESTART_POLICIES:
+        raise ConfigError(f"--restart {restart!r}: expected one of {', '.join(RESTART_POLICIES)}")
+    if max_restarts < 0:
+        raise ConfigError(f"--max-restarts {max_restarts}: must be >= 0")
 
 
 def _python() -> list[str]:
@@ -149,10 +157,7 @@ def launch(
     ``connect``: further endpoints every process connects to (a router, a sensor gateway).
     ``restart``, ``max_restarts``: the supervision policy (module docstring).
     """
-    if restart not in RESTART_POLICIES:
-        raise ConfigError(f"--restart {restart!r}: expected one of {', '.join(RESTART_POLICIES)}")
-    if max_restarts < 0:
-        raise ConfigError(f"--max-restarts {max_restarts}: must be >= 0")
+    check_policy(restart, max_restarts)
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
