@@ -263,3 +263,32 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
         for link in rep["links"].values():
             assert link["received"] > steps / 2, rep  # and the exchange came back
     assert np.isfinite(x[-1]).all()
+
+
+def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path: Path) -> None:
+    """``--restart never``: agent 2 is SIGKILLed and stays down; its neighbours take it for gone
+    and finish the run, the results hold every step of the others, and ``run`` fails at the end
+    saying which agent died."""
+    steps, victim = 3000, 2
+    out = tmp_path / "down"
+    run = _cli("run", "--steps", str(steps), "--seed", "3", "--out", str(out))
+    try:
+        err = _Lines(run.stderr)
+        assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
+        pid = _agent_pid(run.pid, victim)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        run.communicate(timeout=400)
+    finally:
+        _stop(run)
+    assert run.returncode == 2 and "agent 2 failed (exit status -9)" in err.text(), err.text()
+    summary = json.loads((out / "summary.json").read_text())
+    a = summary["faults"]["per_agent"][victim]
+    assert (a["failures"], a["restarts"], a["finished"]) == (1, 0, False)
+    assert summary["faults"]["agent_failures_survived"] == 0
+    assert a["neighbours_saw_gone"] == 2 and a["neighbours_saw_back"] == 0
+    assert summary["steps_recorded"] == steps
+    x = pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
+    for i in (0, 1, 3):
+        assert np.isfinite(x[:, i]).all(), i
+    assert np.isnan(x[-1, victim])

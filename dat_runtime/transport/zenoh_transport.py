@@ -32,8 +32,9 @@ step with everyone, ``rejoin``); a live neighbour that timed out stays in step.
 While j is out of step, i keeps its newest step s_j heard from j (from any valid message, even
 one too far ahead to keep, or from j's answer to a query, below) and at step m:
 
-- j's step-m message is there: i takes it, and j is in step again unless a later step was
-  heard from it (a message kept from before an outage proves nothing);
+- j's step-m message is there: i takes it, and j is in step again if it came on j's prediction
+  key (not from an answer, below, which says nothing about the route from j) and no later step
+  was heard from j (a message kept from before an outage proves nothing);
 - s_j ≥ m: j is at or past step m, and its step-m message, put before its later ones, is not
   coming (lost in the outage, or sent before this process existed): i does not wait;
 - otherwise (j is behind, or not heard from since it came back): i waits while j makes progress,
@@ -47,8 +48,9 @@ kept and their step still waited for.  Each agent answers queries on ``keys.late
 newest prediction payloads (the last 4); i asks j when j comes back and every ``ask_every``
 seconds while it waits for j, so a message put while a route was down (a reconnection, a restarted
 router) is recovered (counted ``recovered``) and a neighbour's step is learnt even when it sends
-nothing new because it waits for i.  ``newest_steps()`` asks every neighbour at once: how a
-restarted agent learns the current step.
+nothing new because it waits for i.  An in-step j whose answer shows a step two or more ahead has
+given up on i (in-step neighbours are at most one step apart): it is out of step from then on.
+``newest_steps()`` asks every neighbour at once: how a restarted agent learns the current step.
 
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
 session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
@@ -427,12 +429,12 @@ class ZenohTransport:
                     self._leave_step(j)  # lost because j is gone (a live but silent j stays)
             else:
                 c.received += 1
-                if self._newest.get(j, step) <= step:  # j is not known to be further: in step
-                    self._in_step.add(j)
                 recovered = self._recovered[j]
-                if step in recovered:
+                if step in recovered:  # from j's answer: says nothing about the route from j
                     c.recovered += 1
                     recovered.discard(step)
+                elif self._newest.get(j, step) <= step:  # j is not known to be further
+                    self._in_step.add(j)
             inbox[j] = values
             for s in [s for s in pending if s < step]:
                 del pending[s]
@@ -442,24 +444,39 @@ class ZenohTransport:
         return inbox
 
     def newest_steps(self, timeout: float = 2.0) -> dict[int, int]:
-        """Ask every live neighbour for its newest prediction; {j: its step} of those that answered
-        within ``timeout`` seconds (a restarted agent learns the current step from this).  The
-        answers are kept as received messages for their step."""
+        """Ask every live neighbour for its newest predictions and wait for the whole answers;
+        {j: its newest step} of those that answered within ``timeout`` seconds (a restarted agent
+        learns the current step from this).  The answers are kept as received messages for their
+        step (see :meth:`start_at`)."""
         end = time.monotonic() + timeout
-        asked_at = -math.inf
+        answered: dict[int, int] = {}
         while True:
             self._poll_liveliness()
-            self._take_answers()
             now = time.monotonic()
             live = [j for j in self._neighbours if j in self._alive]
-            missing = [j for j in live if j not in self._newest]
+            missing = [j for j in live if j not in answered]
             if (live and not missing) or now >= end:
-                return {j: self._newest[j] for j in live if j in self._newest}
-            if now - asked_at >= self._ask_every:
-                for j in missing:
-                    self._ask(j)
-                asked_at = now
-            time.sleep(0.002)
+                return {j: answered[j] for j in live if j in answered}
+            wait = max(0.05, min(1.0, end - now))
+            queries = {
+                j: self._session.get(
+                    keys.latest(self._run, j),
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=wait,
+                )
+                for j in missing
+            }
+            for j, replies in queries.items():
+                for reply in replies:  # until the query is complete (all replies, or timeout)
+                    if reply.ok is None:
+                        continue
+                    payload = reply.ok.payload.to_bytes()
+                    self._last_answer.setdefault(j, deque(maxlen=4)).append(payload)
+                    self._take(j, payload, answer=True)
+                    if j in self._newest:
+                        answered[j] = self._newest[j]
+            if missing and not any(j in answered for j in missing):
+                time.sleep(0.01)
 
     def start_at(self, step: int) -> None:
         """The next ``collect`` is for ``step`` (a rejoining agent that does not start at 0):
@@ -526,12 +543,16 @@ class ZenohTransport:
             return
         if not answer:  # progress: an answer says where j is, not that j moves on
             self._heard[j] = time.monotonic()
+        elif j in self._in_step and msg.step >= self._step + 2:
+            # neighbours in step are at most one step apart (each needs the other's message to
+            # move on): j, by its own account, has given up on us, so it is out of step
+            self._leave_step(j)
         if msg.step > self._newest.get(j, -1):
             self._newest[j] = msg.step
         pending = self._pending[j]
         if abs(msg.step - self._step) > self._window:
-            # too far away to keep; from an in-step neighbour that is not a message we sent
-            # each other, from one out of step it still says where j is
+            # too far from this step to keep: from an in-step neighbour it cannot be one of its
+            # messages (invalid); from one out of step it still tells where j is
             if j in self._in_step and not answer:
                 c.invalid += 1
             elif msg.step < self._step and not answer:
