@@ -48,7 +48,13 @@ class _Lines:
     def __init__(self, stream) -> None:
         self.lines: list[str] = []
         self._cond = threading.Condition()
-        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+        self._thread = threading.Thread(target=self._pump, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def until_closed(self, timeout: float) -> str:
+        """Wait for the end of the stream (the process exited); everything it wrote."""
+        self._thread.join(timeout)
+        return self.text()
 
     def _pump(self, stream) -> None:
         for line in stream:
@@ -122,7 +128,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         pid = _agent_pid(run.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
-        stdout, _ = run.communicate(timeout=400)
+        out_lines = _Lines(run.stdout)
+        run.wait(timeout=400)
+        stdout = out_lines.until_closed(30)
+        err.until_closed(30)
     finally:
         _stop(run)
     assert run.returncode == 0, err.text()
@@ -278,7 +287,9 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
         pid = _agent_pid(run.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
-        run.communicate(timeout=400)
+        _Lines(run.stdout)  # drained, not needed
+        run.wait(timeout=400)
+        err.until_closed(30)
     finally:
         _stop(run)
     assert run.returncode == 2 and "agent 2 failed (exit status -9)" in err.text(), err.text()

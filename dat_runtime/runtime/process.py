@@ -233,7 +233,9 @@ def agent_main(
     return result
 
 
-def _rejoin_step(transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int):
+def _rejoin_step(
+    transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int
+) -> int:
     """The step a restarted agent starts at: the earliest of its neighbours' newest published steps
     (lockstep), or the step after the one the common clock is in (realtime)."""
     transport.wait_ready(rt.ready_timeout_s, any_neighbour=True)
