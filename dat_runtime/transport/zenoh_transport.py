@@ -36,7 +36,9 @@ one too far ahead to keep, or from j's answer to a query, below) and at step m:
   key (not from an answer, below, which says nothing about the route from j) and no later step
   was heard from j (a message kept from before an outage proves nothing);
 - s_j ≥ m: j is at or past step m, and its step-m message, put before its later ones, is not
-  coming (lost in the outage, or sent before this process existed): i does not wait;
+  coming on its key (lost in the outage, or sent before this process existed): i does not wait,
+  except, when s_j < m + 4, for j's answer to one query (below), which holds the message if j
+  still has it;
 - otherwise (j is behind, or not heard from since it came back): i waits while j makes progress,
   at most ``timeout`` seconds since its last message (or since it came back), so a neighbour
   catching up is waited for and a silent one is not waited for again and again.
@@ -103,6 +105,8 @@ __all__ = [
 ]
 
 Mode = Literal["peer", "client", "router"]
+
+_ANSWER_DEPTH = 4  # predictions an agent's answer holds: its last ones
 
 
 def loopback(port: int) -> str:
@@ -245,6 +249,7 @@ class ZenohTransport:
         self._newest: dict[int, int] = {}  # j -> newest step heard from j since it left step
         self._heard = dict.fromkeys(nb, now)  # j -> when j was last heard from (or came back)
         self._asked: dict[int, float] = {}  # j -> when j was last asked for its newest prediction
+        self._answered_at: dict[int, float] = {}  # j -> when an answer from j last came in
         self._seen: set[int] = set()  # neighbours whose token was seen at least once
         self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
         self._last_answer: dict[int, deque[bytes]] = {}  # j -> the newest answers j gave
@@ -255,7 +260,7 @@ class ZenohTransport:
         self._reconnect_grace = 1.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
         # behind also gets the message for its step (both may have been put during an outage)
-        self._latest: deque[bytes] = deque(maxlen=4)
+        self._latest: deque[bytes] = deque(maxlen=_ANSWER_DEPTH)
         self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
@@ -471,7 +476,7 @@ class ZenohTransport:
                     if reply.ok is None:
                         continue
                     payload = reply.ok.payload.to_bytes()
-                    self._last_answer.setdefault(j, deque(maxlen=4)).append(payload)
+                    self._last_answer.setdefault(j, deque(maxlen=_ANSWER_DEPTH)).append(payload)
                     self._take(j, payload, answer=True)
                     if j in self._newest:
                         answered[j] = self._newest[j]
@@ -571,7 +576,14 @@ class ZenohTransport:
             return self._reachable(j, now) and now < start + self.timeout
         newest = self._newest.get(j)
         if newest is not None and newest >= self._step:
-            return False  # j is at or past this step: its message is not coming
+            # j is at or past this step: its message is not coming on its key.  If j is only just
+            # past it, the message may have been put while the route was down and j's answer
+            # (its last few payloads) holds it: ask once and wait for that answer, briefly
+            if newest - self._step >= _ANSWER_DEPTH:
+                return False
+            if self._asked.get(j, -math.inf) < start:
+                self._ask(j)
+            return self._answered_at.get(j, -math.inf) < start and now < start + self._ask_every
         return self._reachable(j, now) and now < self._heard[j] + self.timeout
 
     def _reachable(self, j: int, now: float) -> bool:
@@ -623,7 +635,8 @@ class ZenohTransport:
         answers = self._answers
         while answers:
             j, payload = answers.popleft()
-            self._last_answer.setdefault(j, deque(maxlen=4)).append(payload)
+            self._answered_at[j] = time.monotonic()
+            self._last_answer.setdefault(j, deque(maxlen=_ANSWER_DEPTH)).append(payload)
             self._take(j, payload, answer=True)
 
     def _poll_liveliness(self) -> bool:
