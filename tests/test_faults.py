@@ -81,9 +81,10 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def _cli(*args: str) -> subprocess.Popen:
+def _cli(*args: str, stdin: int | None = None) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "dat_runtime", *args],
+        stdin=stdin,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -177,7 +178,7 @@ def _step_of(line: str) -> int:
     return int(head[5:]) if head.startswith("step ") and head[5:].isdigit() else -1
 
 
-def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int):
+def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, realtime: bool = False):
     """A Python router, the monitor and the paper example's 4 agents in client mode on loopback;
     the router is SIGKILLed once the monitor's progress shows step ``outage_at``, and started again
     on the same port.  Returns (summary, trace x, agents' RESULT reports, router restart time)."""
@@ -196,11 +197,28 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int):
         procs.append(monitor)
         assert monitor.stdout.readline().strip() == "READY"
         progress = _Lines(monitor.stderr)
+        go = ["--wait-go"] if realtime else []
         agents = [
-            _cli("agent", "--id", str(i), *common, "--expect-monitor", "--announce")
+            _cli(
+                "agent",
+                "--id",
+                str(i),
+                *common,
+                "--expect-monitor",
+                "--announce",
+                *go,
+                stdin=subprocess.PIPE,
+            )
             for i in range(4)
         ]
         procs.extend(agents)
+        for a in agents:  # every agent is ready; realtime: then the common start, as run does it
+            assert a.stdout.readline().strip() == "READY", a.stderr.read()
+        if realtime:
+            epoch = time.time() + 0.5
+            for a in agents:
+                a.stdin.write(f"GO {epoch!r}\n")
+                a.stdin.flush()
         assert progress.wait_for(lambda x: _step_of(x) >= outage_at, 240), progress.text()
         router.kill()
         router.wait()
@@ -249,18 +267,13 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
 def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -> None:
     """The same outage under the realtime clock: steps go on by the wall clock, so the messages of
     the outage are lost, counted, and the exchange resumes after the clients reconnect."""
-    period_ms, steps = 20, 750
-    start_at = time.time() + 12.0  # the common epoch of agents started by hand
+    period_ms, steps = 20, 1000
     summary, x, reports, restart_s = _router_run(
         tmp_path,
         "rrreal",
-        [
-            f"run.steps={steps}",
-            "runtime.clock='realtime'",
-            f"runtime.period_ms={period_ms}",
-            f"runtime.start_at={start_at!r}",
-        ],
+        [f"run.steps={steps}", "runtime.clock='realtime'", f"runtime.period_ms={period_ms}"],
         150,
+        realtime=True,
     )
     print("router down", round(restart_s, 2), "s; agents", reports)
     assert summary["steps_recorded"] == steps
