@@ -48,10 +48,12 @@ waiting for messages that were never delivered; then all are in step again.  The
 *in-step* neighbours is unchanged, so messages for future steps that arrive out of order are still
 kept and their step still waited for.  Each agent answers queries on ``keys.latest`` with its
 newest prediction payloads (the last 4); i asks j when j comes back and every ``ask_every``
-seconds while it waits for j, so a message put while a route was down (a reconnection, a restarted
-router) is recovered (counted ``recovered``) and a neighbour's step is learnt even when it sends
-nothing new because it waits for i.  An in-step j whose answer shows a step two or more ahead has
-given up on i (in-step neighbours are at most one step apart): it is out of step from then on.
+seconds while it waits for j out of step (never in step: the ordinary path is unchanged), so a
+message put while a route was down (a reconnection, a restarted router) is recovered (counted
+``recovered``; its copy arriving later on the key is not counted ``late``) and a neighbour's step
+is learnt even when it sends nothing new because it waits for i.  An in-step j whose (late)
+answer shows a step two or more ahead has given up on i (in-step neighbours are at most one step
+apart): it is out of step from then on.
 ``newest_steps()`` asks every neighbour at once: how a restarted agent learns the current step.
 
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
@@ -254,6 +256,8 @@ class ZenohTransport:
         self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
         self._last_answer: dict[int, deque[bytes]] = {}  # j -> the newest answers j gave
         self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
+        # steps lately taken from answers, whose copies on the key may still come
+        self._from_answers: dict[int, deque[int]] = {j: deque(maxlen=64) for j in nb}
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
         self._cut_off_at = -math.inf  # when this session was last seen without a router
@@ -416,8 +420,11 @@ class ZenohTransport:
             waiting = [j for j in waiting if not self._drain(j) and self._waits_for(j, start, now)]
             if not waiting or (deadline is not None and now >= deadline):
                 break
-            for j in waiting:
-                if now - max(start, self._asked.get(j, -math.inf)) >= self._ask_every:
+            for j in waiting:  # in-step neighbours are not asked: the ordinary path stays as it was
+                if (
+                    j not in self._in_step
+                    and now - max(start, self._asked.get(j, -math.inf)) >= self._ask_every
+                ):
                     self._ask(j)
             pause = min(max(pause * 2.0, first), top)
             if deadline is not None:
@@ -438,6 +445,7 @@ class ZenohTransport:
                 if step in recovered:  # from j's answer: says nothing about the route from j
                     c.recovered += 1
                     recovered.discard(step)
+                    self._from_answers[j].append(step)  # its copy on the key is no duplicate
                 elif self._newest.get(j, step) <= step:  # j is not known to be further
                     self._in_step.add(j)
             inbox[j] = values
@@ -563,12 +571,23 @@ class ZenohTransport:
             elif msg.step < self._step and not answer:
                 c.late += 1
         elif msg.step < self._step or msg.step in pending:
-            if not answer:  # an answer we asked for is no duplicate the network made
+            # an answer we asked for is no duplicate the network made, nor is the copy on the key
+            # of a message we already took from an answer
+            if not answer and not self._was_answered(j, msg.step):
                 c.late += 1
         else:
             pending[msg.step] = msg.values
             if answer:
                 self._recovered[j].add(msg.step)
+
+    def _was_answered(self, j: int, step: int) -> bool:
+        """Whether j's step-``step`` message was already taken from an answer (then forget it)."""
+        if step in self._recovered[j] or step in self._from_answers[j]:
+            self._recovered[j].discard(step)
+            if step in self._from_answers[j]:
+                self._from_answers[j].remove(step)
+            return True
+        return False
 
     def _waits_for(self, j: int, start: float, now: float) -> bool:
         """Whether collect still waits for j's current-step message (see "out of step")."""
