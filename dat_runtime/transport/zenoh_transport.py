@@ -37,8 +37,8 @@ one too far ahead to keep, or from j's answer to a query, below) and at step m:
   was heard from j (a message kept from before an outage proves nothing);
 - s_j ≥ m: j is at or past step m, and its step-m message, put before its later ones, is not
   coming on its key (lost in the outage, or sent before this process existed): i does not wait,
-  except, when s_j < m + 4, for j's answer to one query (below), which holds the message if j
-  still has it;
+  except, when s_j < m + 4, for j's answer (below; at most 5 ``ask_every``), which holds the
+  message if j still has it;
 - otherwise (j is behind, or not heard from since it came back): i waits while j makes progress,
   at most ``timeout`` seconds since its last message (or since it came back), so a neighbour
   catching up is waited for and a silent one is not waited for again and again.
@@ -602,7 +602,10 @@ class ZenohTransport:
                 return False
             if self._asked.get(j, -math.inf) < start:
                 self._ask(j)
-            return self._answered_at.get(j, -math.inf) < start and now < start + self._ask_every
+            # (asked again every ask_every by collect: right after a reconnection the first
+            # query can find no route to j's queryable yet)
+            answered = self._answered_at.get(j, -math.inf) >= start
+            return not answered and now < start + 5 * self._ask_every
         return self._reachable(j, now) and now < self._heard[j] + self.timeout
 
     def _reachable(self, j: int, now: float) -> bool:
