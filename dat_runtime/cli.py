@@ -395,6 +395,10 @@ def agent(
     ] = False,
     heartbeat: HeartbeatOpt = None,
     heartbeat_s: HeartbeatSOpt = 1.0,
+    rejoin: Annotated[
+        bool,
+        typer.Option(help="Join a run under way at its current step, with fresh state."),
+    ] = False,
 ) -> None:
     """Run one agent: its filter, predictor and consensus, exchanging predictions over Zenoh.
 
@@ -418,6 +422,7 @@ def agent(
             expect_monitor=s.expect_monitor,
             heartbeat=s.heartbeat,
             heartbeat_s=s.heartbeat_s,
+            rejoin=s.rejoin,
         )
     except Stopped:
         sys.exit(143)
@@ -592,11 +597,18 @@ def run(
             show_default=False,
         ),
     ] = None,
+    restart: Annotated[
+        str,
+        typer.Option(
+            help="never | on-failure: restart an agent process that dies, to rejoin the run."
+        ),
+    ] = "never",
+    max_restarts: Annotated[int, typer.Option(help="Restarts allowed per agent.")] = 3,
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
     from dat_runtime import results
-    from dat_runtime.runtime.launcher import launch
+    from dat_runtime.runtime.launcher import check_policy, launch
     from dat_runtime.runtime.process import Stopped, on_signals
 
     on_signals()
@@ -622,6 +634,7 @@ def run(
     from dat_runtime.dashboard.sink import parse_target
 
     parse_target(rerun)  # refuse a bad --rerun before anything starts
+    check_policy(restart, max_restarts)
     out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
     results.prepare_dir(out, overwrite)
     try:
@@ -633,6 +646,8 @@ def run(
             connect=connect,
             rerun=rerun,
             security_dir=security_dir,
+            restart=restart,
+            max_restarts=max_restarts,
         )
     except Stopped as why:
         err_console.print(
@@ -668,6 +683,32 @@ def run(
             markup=False,
             highlight=False,
         )
+
+    _print_faults(summary.get("faults"))
+
+
+def _print_faults(faults: dict | None) -> None:
+    """The launcher's fault summary: agent processes that failed, restarts, rejoins."""
+    if not faults or not faults["agent_failures"]:
+        return
+    t = Table(
+        title=f"faults: {faults['agent_failures']} agent failures, "
+        f"{faults['agent_failures_survived']} survived (restart {faults['restart_policy']})"
+    )
+    cols = ("agent", "exit statuses", "restarts", "rejoined at", "finished", "seen gone/back")
+    for col in cols:
+        t.add_column(col, justify="right")
+    for a in faults["per_agent"]:
+        if a["failures"]:
+            t.add_row(
+                str(a["agent"]),
+                ", ".join(map(str, a["exit_statuses"])),
+                str(a["restarts"]),
+                "" if a["rejoined_at"] is None else f"step {a['rejoined_at']}",
+                "yes" if a["finished"] else "no",
+                f"{a['neighbours_saw_gone']}/{a['neighbours_saw_back']}",
+            )
+    out_console.print(t)
 
 
 security_app = typer.Typer(

@@ -313,6 +313,9 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         rule("monitor-recover", ["ingress", "egress"], every_message, [every_telemetry_adv]),
         rule("monitor-recovered", ["ingress", "egress"], ["query", "reply"], [every_telemetry]),
         rule("agent-see-recovery", ["egress"], every_message, [every_telemetry_adv]),
+        # agents ask each other's 'latest' queryables (rejoin, resynchronisation after an outage)
+        rule("agent-ask-latest", ["ingress"], ["query"], [f"{base}/agent/*/latest"]),
+        rule("agent-latest-answers", ["egress"], ["reply"], [f"{base}/agent/*/latest"]),
     ]
     subjects = [{"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies = [
@@ -340,6 +343,8 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         "liveliness-deliver",
         "monitor-watch",
         "agent-see-recovery",
+        "agent-ask-latest",
+        "agent-latest-answers",
     ]
     for i in range(n_agents):
         name = agent_name(i)
@@ -357,8 +362,13 @@ def router_policy(n_agents: int, run: str = "*") -> dict[str, Any]:
         rules.append(rule(f"{name}-cached", ["ingress"], ["reply"], [f"{own}/telemetry"]))
         rules.append(rule(f"{name}-ack", ["ingress"], ["declare_subscriber"], [f"{own}/ack"]))
         rules.append(rule(f"{name}-ack-deliver", ["egress"], ["put"], [f"{own}/ack"]))
+        # its 'latest' queryable, which a rejoining or resynchronising neighbour asks
+        rules.append(
+            rule(f"{name}-latest", ["ingress"], ["declare_queryable", "reply"], [f"{own}/latest"])
+        )
+        rules.append(rule(f"{name}-latest-asked", ["egress"], ["query"], [f"{own}/latest"]))
         own_rules = [f"{name}-{r}" for r in ("publish", "token", "cache", "cached", "ack",
-                                             "ack-deliver")]  # fmt: skip
+                                             "ack-deliver", "latest", "latest-asked")]  # fmt: skip
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"id": name, "rules": [*own_rules, *shared], "subjects": [name]})
     return {

@@ -139,6 +139,7 @@ class AgentSettings(_Process):
     id: int | Literal["hostname"] | None = None
     """This agent's id: a number, or ``hostname`` (the StatefulSet ordinal of the host name)."""
     expect_monitor: bool = False
+    rejoin: bool = False
 
     @field_validator("id", mode="before")
     @classmethod

@@ -164,6 +164,11 @@ def open_session(
         return session
 
 
+def _mode(net: Network) -> str:
+    """The Zenoh mode ``net`` opens in (its own, or its config file's)."""
+    return json.loads(net.zenoh_config().get_json("mode"))
+
+
 def _endpoints(config: zenoh.Config, key: str) -> list[str]:
     """``listen/endpoints`` or ``connect/endpoints``: a list, or one list per mode in a file."""
     value = json.loads(config.get_json(key)) or []
@@ -235,10 +240,20 @@ def agent_main(
     mode: Mode = Mode.FULL,
     heartbeat: Path | None = None,
     heartbeat_s: float = 1.0,
+    rejoin: bool = False,
 ) -> AgentResult:
     """Run one agent to the end of the run (or until a signal); returns what it did.
 
     ``heartbeat``: write the heartbeat file there every ``heartbeat_s`` seconds.
+
+    ``rejoin``: this is a restarted agent joining a run under way.  It starts with fresh state (the
+    configured initial values) at the current step, learnt from its neighbours' newest predictions
+    (lockstep: the earliest of them) or from the common start time (realtime), out of step with
+    every neighbour until their messages line up (see :mod:`dat_runtime.transport.zenoh_transport`).
+
+    With ``announce``, the last line on stdout is ``RESULT <json>``: the first step and the steps
+    run, the link counters summed over the neighbours and per neighbour (``links``; the launcher's
+    fault summary reads it).
     """
     if not 0 <= agent_id < params.n_agents:
         raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")
@@ -272,24 +287,35 @@ def agent_main(
             timeout=rt.timeout_s,
             measurements=external,
             telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
+            hold_when_cut_off=_mode(net) == "client",
+            rejoin=rejoin,
         )
     except BaseException:
         session.close()  # an open session left behind can hang the exit (NOTES.md)
         raise
     feed = _ExternalFeed(transport) if external else None
     try:
-        if hb is not None:
-            hb.waiting(rt.ready_timeout_s, "the neighbours")
-        transport.wait_ready(rt.ready_timeout_s)
+        start = 0
+        if rejoin:
+            epoch = None if rt.clock == "lockstep" else rt.start_at
+            clock = _clock(rt, epoch)
+            if hb is not None:
+                hb.waiting(rt.ready_timeout_s, "a neighbour's step")
+            start = _rejoin_step(transport, rt, clock, cfg.run.steps)
+        else:
+            if hb is not None:
+                hb.waiting(rt.ready_timeout_s, "the neighbours")
+            transport.wait_ready(rt.ready_timeout_s)
         if expect_monitor:
             if hb is not None:
                 hb.waiting(rt.ready_timeout_s, "the monitor")
             transport.wait_telemetry_ready(rt.ready_timeout_s)
         if announce:
             _announce("READY")
-        if wait_go and hb is not None:
-            hb.waiting(rt.ready_timeout_s, "the launcher's GO")
-        epoch = _wait_go() if wait_go else None
+        if not rejoin:
+            if wait_go and hb is not None:
+                hb.waiting(rt.ready_timeout_s, "the launcher's GO")
+            clock = _clock(rt, _wait_go() if wait_go else None)
         burst = rt.burst and GilbertElliott(**rt.burst.model_dump())
         shim = FaultShim(
             transport,
@@ -299,38 +325,44 @@ def agent_main(
             latency=rt.latency,
             burst=burst,
         )
-        sensor = feed if feed is not None else SimulatedSensor(params, agent_id, cfg.run.seed)
-        clock = _clock(rt, epoch)
+        if feed is not None:
+            sensor = feed
+        else:
+            sensor = SimulatedSensor(params, agent_id, cfg.run.seed)
+            for m in range(start):  # the simulated world went on while this agent was down
+                sensor.read(m)
+                sensor.advance(m)
         if hb is not None and isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + step_bound, "the start time")
-        res = run_agent(
+        result = run_agent(
             AgentCore(params, agent_id, mode, kalman=rt.kalman),
             shim,
             clock,
             sensor,
             cfg.run.steps,
             telemetry_every=rt.telemetry_every,
+            start=start,
             heartbeat=hb,
         )
+        links = {str(j): c.as_dict() for j, c in shim.counters().items()}
         if expect_monitor:
             # stay (and keep serving the telemetry cache) until the monitor holds every step:
             # a monitor that is down or restarting recovers them from the cache
             first = min(1.0, rt.monitor_outage_s)
-            held = transport.wait_acknowledged(res.steps_done, first)
-            if held < res.steps_done:
+            held = transport.wait_acknowledged(result.steps_done, first)
+            if held < result.steps_done:
                 _say(
-                    f"agent {agent_id}: {res.steps_done} steps done, the monitor holds {held}; "
+                    f"agent {agent_id}: {result.steps_done} steps done, the monitor holds {held}; "
                     f"waiting for it (runtime.monitor_outage_s = {rt.monitor_outage_s:g} s)"
                 )
-                held = transport.wait_acknowledged(res.steps_done, rt.monitor_outage_s - first)
-            if held < res.steps_done:
+                held = transport.wait_acknowledged(result.steps_done, rt.monitor_outage_s - first)
+            if held < result.steps_done:
                 _say(
-                    f"agent {agent_id}: the monitor holds {held} of {res.steps_done} steps "
+                    f"agent {agent_id}: the monitor holds {held} of {result.steps_done} steps "
                     f"after {rt.monitor_outage_s:g} s (runtime.monitor_outage_s); exiting"
                 )
         if hb is not None:
-            hb.done(res.steps_done)
-        return res
+            hb.done(result.steps_done)
     finally:
         transport.close()
         if feed is not None:
@@ -339,6 +371,31 @@ def agent_main(
                 f"agent {agent_id}: external measurements received {ext.received}, "
                 f"stale {ext.stale}, invalid {transport.measurement_invalid}"
             )
+    if announce:
+        report = {"agent": agent_id, "start": result.start, "steps": result.steps_done}
+        _announce("RESULT " + json.dumps(report | result.counters.as_dict() | {"links": links}))
+    return result
+
+
+def _rejoin_step(
+    transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int
+) -> int:
+    """The step a restarted agent starts at: the earliest of its neighbours' newest published steps
+    (lockstep), or the step after the one the common clock is in (realtime)."""
+    transport.wait_ready(rt.ready_timeout_s, any_neighbour=True)
+    if isinstance(clock, Realtime):
+        start = clock.current() + 1
+    else:
+        newest = transport.newest_steps(min(5.0, rt.ready_timeout_s))
+        if not newest:
+            raise TransportError("rejoin: no neighbour told its step")
+        # the earliest: the neighbours may have drifted apart while this agent was down (a leaf
+        # on its far side ran on alone); the ones ahead then wait for it while it catches up
+        start = min(newest.values())
+    start = min(start, steps)
+    transport.start_at(start)
+    _say(f"agent {transport.agent}: rejoining at step {start} with fresh state")
+    return start
 
 
 def monitor_main(
@@ -376,6 +433,11 @@ def monitor_main(
     keys.validate_run(rt.run)
     steps = cfg.run.steps
     asm = TraceAssembler(params, steps)
+
+    def cut_off(session: zenoh.Session) -> bool:
+        # a client without its router sees every agent vanish (a router restart): not the end
+        return net.mode == "client" and not session.info.routers_zid()
+
     run_id = codec.run_id(rt.run)
     started = time.time()  # samples stamped earlier than this come from an agent's cache
     config = cfg.model_dump(mode="json")
@@ -475,7 +537,7 @@ def monitor_main(
                     last_data = now
                 if got:
                     last_data = now
-                elif seen and not alive and now - last_data > 3.0:
+                elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
                     break  # every agent that was here is gone, and nothing more is arriving
                 elif now - last_data > idle_timeout_s:
                     break

@@ -6,6 +6,9 @@ Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal i
     dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per batch of steps
     dat/<run>/agent/<i>/measurement   z_i(m), published by an external sensor for agent i
     dat/<run>/agent/<i>/ack           the monitor's receipt: how many of agent i's steps it holds
+    dat/<run>/agent/<i>/latest        queryable: agent i's newest prediction payload (the same
+                                      bytes it last put on ``predicted``), for a neighbour that
+                                      rejoins or has to resynchronise
     dat/<run>/alive/<i>               liveliness token of agent i (declared once it can receive)
     dat/<run>/monitor/alive           liveliness token of the monitor (declared once it subscribes)
 
@@ -24,6 +27,7 @@ __all__ = [
     "telemetry",
     "measurement",
     "ack",
+    "latest",
     "alive",
     "monitor_alive",
     "all_predicted",
@@ -35,7 +39,7 @@ __all__ = [
 
 ROOT = "dat"
 _FORBIDDEN = set("*$/#?")
-_TOPICS = ("predicted", "telemetry", "measurement", "ack")
+_TOPICS = ("predicted", "telemetry", "measurement", "ack", "latest")
 
 
 def validate_run(run: str) -> str:
@@ -81,6 +85,11 @@ def ack(run: str, agent: int) -> str:
 def monitor_alive(run: str) -> str:
     """Liveliness token key of the monitor (not matched by :func:`all_alive`)."""
     return f"{ROOT}/{validate_run(run)}/monitor/alive"
+
+
+def latest(run: str, agent: int) -> str:
+    """Key of agent ``agent``'s queryable that answers with its newest prediction payload."""
+    return _agent_key(run, agent, "latest")
 
 
 def alive(run: str, agent: int) -> str:
