@@ -150,19 +150,24 @@ def step_rows(
     for i in prange(rows):
         r_out = _reference_row(i, step, noise_key, model, state, inputs, use_kf, use_pred, k_r,
                                seen)  # fmt: skip
-        # Σ_j θ_ij a_ij (x̂_i^s − x̂_j^s), accumulated in row i of x_next (written last).  θ is a
-        # weight, not a branch: a coin-flip branch per link costs more than the arithmetic.
+        # Σ_j θ_ij a_ij (x̂_i^s − x̂_j^s) = d̃_i x̂_i^s − Σ_j θ_ij a_ij x̂_j^s (the delivered degree
+        # d̃_i times the row, minus the delivered neighbours' sum, as the numpy engine's L̃ x̂),
+        # the sum accumulated in row i of x_next (written last).  θ is a weight, not a branch: a
+        # coin-flip branch per link costs more than the arithmetic.
         for s in range(n):
             x_next[i, s] = 0.0
+        degree = 0.0
         for e in range(row_ptr[i], row_ptr[i + 1]):
             w = 1.0 * theta[theta_of[e]]
+            degree += w
             j = senders[e]
             for s in range(n):
-                x_next[i, s] += w * (x_cur[i, s] - x_cur[j, s])
+                x_next[i, s] += w * x_cur[j, s]
         for s in range(n):
             prev = r_out if s == 0 else x_cur[i, s - 1]
+            cons = degree * x_cur[i, s] - x_next[i, s]
             # eq4-1: u^s = −ε Σ_j θ_ij a_ij (x̂_i^s − x̂_j^s) + α (x̂_i^{s−1} − x̂_i^s)
-            x_next[i, s] = x_next[i, s] * -eps - alpha * x_cur[i, s] + alpha * prev
+            x_next[i, s] = cons * -eps - alpha * x_cur[i, s] + alpha * prev
         # x_next[i] now holds u(m+τ); the branches below are per call, outside the stage loops
         if head < 0:
             for s in range(n):
