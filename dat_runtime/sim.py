@@ -47,6 +47,23 @@ class SimResult:
     final_x: NDArray[np.float64]  # (M, N, n) x(T)
 
 
+def _drop_streams(params: Params, trials: int, seed: int) -> tuple[NDArray, NDArray, bool]:
+    """The θ streams of every trial, shape (trials, K), and their thresholds (K,).
+
+    Per-link: one stream per edge e (K = |E|), read by both directions.  Per-direction: stream e
+    is edge e's receiver edges[e, 0] hearing edges[e, 1], stream |E| + e the reverse (K = 2|E|).
+    The third value says whether the model is per-link.
+    """
+    edges, tt = params.edges, np.arange(trials)[:, None]
+    if params.drop_model == "per-link":
+        keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
+        return keys, drops.threshold(params.drop_prob), True
+    receivers = np.concatenate([edges[:, 0], edges[:, 1]])
+    senders = np.concatenate([edges[:, 1], edges[:, 0]])
+    keys = drops.link_keys(seed, tt, receivers[None, :], senders[None, :], "per-direction")
+    return keys, drops.threshold(np.concatenate([params.drop_prob] * 2)), False
+
+
 class _DeliveredLaplacian:
     """L̃(m): the block-diagonal Laplacian of the delivered directed links of every trial.
 
@@ -76,20 +93,9 @@ class _DeliveredLaplacian:
         self._row_start = (row_start[None, :] + (t * width)[:, None]).ravel()
         self._shape = (trials * n, trials * n)
         self._idx = idx
-        tt = t[:, None]
-        if params.drop_model == "per-link":
-            # both directions of a link share one draw: entry (t, i <- j) reads θ of edge {i, j}
-            self._keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
-            self._thresh = drops.threshold(params.drop_prob)
-            source, per_trial = edge, n_edges
-        else:
-            senders = np.concatenate([edges[:, 1], edges[:, 0]])
-            receivers = np.concatenate([edges[:, 0], edges[:, 1]])
-            self._keys = drops.link_keys(
-                seed, tt, receivers[None, :], senders[None, :], "per-direction"
-            )
-            self._thresh = drops.threshold(np.concatenate([params.drop_prob] * 2))
-            source, per_trial = direction, 2 * n_edges
+        self._keys, self._thresh, per_link = _drop_streams(params, trials, seed)
+        # both directions of a link share one draw per-link: entry (t, i <- j) reads edge {i, j}
+        source, per_trial = (edge, n_edges) if per_link else (direction, 2 * n_edges)
         # where each stored entry reads its θ; diagonal slots read a constant True at the end
         take = source[None, :] + (t * per_trial)[:, None]
         take[:, ~is_off] = trials * per_trial
@@ -202,8 +208,8 @@ class _NumpyEngine:
 
 
 class _NumbaEngine:
-    """The same step in two compiled passes over the rows (:mod:`dat_runtime.kernel`): the
-    reference side, then the consensus side fused with the plant and the next step's predictor."""
+    """The same step compiled (:mod:`dat_runtime.kernel`): θ(m) drawn, then one pass over the rows
+    doing the reference side, the consensus, the plant and the next step's predictor."""
 
     def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
         from dat_runtime import kernel
@@ -215,14 +221,10 @@ class _NumbaEngine:
         receivers = np.concatenate([edges[:, 0], edges[:, 1]])
         senders = np.concatenate([edges[:, 1], edges[:, 0]])
         tt = np.arange(trials)[:, None]
-        # θ keys in the order of _DeliveredLaplacian (the same draws); entries sorted by receiver
-        if params.drop_model == "per-link":
-            keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
-            thresh = drops.threshold(params.drop_prob)
+        keys, thresh, per_link = _drop_streams(params, trials, seed)  # as _DeliveredLaplacian's
+        if per_link:
             source, per_trial = np.concatenate([e_idx, e_idx]), n_edges
         else:
-            keys = drops.link_keys(seed, tt, receivers[None, :], senders[None, :], "per-direction")
-            thresh = drops.threshold(np.concatenate([params.drop_prob] * 2))
             source, per_trial = np.arange(2 * n_edges), 2 * n_edges
         order = np.lexsort((senders, receivers))
         receivers, senders, source = receivers[order], senders[order], source[order]
