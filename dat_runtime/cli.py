@@ -404,16 +404,17 @@ def agent(
 
     Every option can also be set as DAT_<OPTION> (DAT_ID, DAT_CONNECT, ...; see the README).
     """
-    from dat_runtime.runtime.process import Stopped, agent_main, on_signals
+    from dat_runtime.runtime.agent_exec import exec_agent
+    from dat_runtime.runtime.process import AgentPlan, AgentSpec, Stopped, on_signals
 
     on_signals(die_with_parent=announce)
-    s = _settings(ctx, settings.AgentSettings)
-    agent_id = s.agent_id()
-    cfg = _load(s.config, list(s.sets), {})
-    params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
     try:
-        res = agent_main(
-            cfg,
+        s = _settings(ctx, settings.AgentSettings)
+        agent_id = s.agent_id()
+        cfg = _load(s.config, list(s.sets), {})
+        params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
+        plan = AgentPlan(
+            AgentSpec.of(cfg),
             params,
             agent_id,
             _network(s, s.zenoh_mode),
@@ -426,19 +427,7 @@ def agent(
         )
     except Stopped:
         sys.exit(143)
-    c = res.counters
-    from dat_runtime.runtime.agent import memory_mb
-
-    rss, uss = memory_mb()
-    err_console.print(
-        f"agent {agent_id}: {res.steps_done} steps at {res.steps_per_s:.0f} steps/s, "
-        f"RSS {rss:.1f} MB, USS {uss:.1f} MB (RSS after warm-up {res.rss_warm_mb:.1f} MB); "
-        f"received {c.received}, "
-        f"injected drops {c.injected_drops}, "
-        f"lost {c.lost}, late {c.late}, invalid {c.invalid}",
-        markup=False,
-        highlight=False,
-    )
+    exec_agent(plan)  # validated: the agent itself runs in a lean process (same PID)
 
 
 @app.command()

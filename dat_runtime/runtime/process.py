@@ -29,13 +29,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
 import zenoh.ext
 
-from dat_runtime import config as cfg_mod
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import CodecError, ConfigError, TransportError
@@ -52,8 +51,13 @@ from dat_runtime.transport.shim import FaultShim, GilbertElliott
 from dat_runtime.transport.zenoh_transport import Mode as ZMode
 from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
+if TYPE_CHECKING:  # an agent process never loads the configuration code (pydantic): see AgentSpec
+    from dat_runtime import config as cfg_mod
+
 __all__ = [
     "ATTEMPT_MS",
+    "AgentPlan",
+    "AgentSpec",
     "Network",
     "Stopped",
     "agent_main",
@@ -200,7 +204,90 @@ def _wait_go() -> float:
     return float(parts[1])
 
 
-def _clock(rt: cfg_mod.RuntimeConfig, epoch: float | None) -> Clock:
+@dataclass(frozen=True)
+class AgentSpec:
+    """What an agent process reads of a validated :class:`~dat_runtime.config.Config`, as plain
+    values: ``dat-runtime agent`` validates, then hands this to its lean second stage
+    (:mod:`dat_runtime.runtime.agent_exec`), which loads no configuration code."""
+
+    run: str
+    steps: int
+    seed: int
+    clock: str  # lockstep | realtime
+    period_ms: float
+    collect_fraction: float
+    start_at: float | None
+    timeout_s: float
+    ready_timeout_s: float
+    sensor: str  # simulated | external
+    latency: int
+    burst: dict[str, float] | None  # GilbertElliott's arguments
+    lease_ms: int
+    telemetry_every: int
+    telemetry_cache: int  # batches (resolved: cfg_mod.telemetry_cache_batches)
+    monitor_outage_s: float
+    kalman: str  # filterpy | numpy
+
+    @classmethod
+    def of(cls, cfg: cfg_mod.Config) -> AgentSpec:
+        from dat_runtime import config as cfg_mod
+
+        rt = cfg.runtime
+        return cls(
+            run=rt.run,
+            steps=cfg.run.steps,
+            seed=cfg.run.seed,
+            clock=rt.clock,
+            period_ms=rt.period_ms,
+            collect_fraction=rt.collect_fraction,
+            start_at=rt.start_at,
+            timeout_s=rt.timeout_s,
+            ready_timeout_s=rt.ready_timeout_s,
+            sensor=rt.sensor,
+            latency=rt.latency,
+            burst=None if rt.burst is None else rt.burst.model_dump(),
+            lease_ms=rt.lease_ms,
+            telemetry_every=rt.telemetry_every,
+            telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
+            monitor_outage_s=rt.monitor_outage_s,
+            kalman=rt.kalman,
+        )
+
+
+@dataclass(frozen=True)
+class AgentPlan:
+    """Everything :func:`agent_main` is called with: what the first stage of ``dat-runtime agent``
+    passes to the second (see :mod:`dat_runtime.runtime.agent_exec`)."""
+
+    spec: AgentSpec
+    params: Params
+    agent_id: int
+    net: Network
+    announce: bool = False
+    wait_go: bool = False
+    expect_monitor: bool = False
+    mode: Mode = Mode.FULL
+    heartbeat: Path | None = None
+    heartbeat_s: float = 1.0
+    rejoin: bool = False
+
+    def run(self) -> AgentResult:
+        return agent_main(
+            self.spec,
+            self.params,
+            self.agent_id,
+            self.net,
+            announce=self.announce,
+            wait_go=self.wait_go,
+            expect_monitor=self.expect_monitor,
+            mode=self.mode,
+            heartbeat=self.heartbeat,
+            heartbeat_s=self.heartbeat_s,
+            rejoin=self.rejoin,
+        )
+
+
+def _clock(rt: AgentSpec, epoch: float | None) -> Clock:
     if rt.clock == "lockstep":
         return Lockstep()
     if epoch is None:
@@ -229,7 +316,7 @@ class _ExternalFeed:
 
 
 def agent_main(
-    cfg: cfg_mod.Config,
+    spec: AgentSpec,
     params: Params,
     agent_id: int,
     net: Network,
@@ -257,7 +344,7 @@ def agent_main(
     """
     if not 0 <= agent_id < params.n_agents:
         raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")
-    rt = cfg.runtime
+    rt = spec
     keys.validate_run(rt.run)
     neighbours = params.neighbours(agent_id)
     external = rt.sensor == "external"
@@ -268,7 +355,7 @@ def agent_main(
         heartbeat_s,
         role="agent",
         ident=agent_id,
-        steps=cfg.run.steps,
+        steps=rt.steps,
         step_bound_s=step_bound,
     )
     if hb is not None:
@@ -286,7 +373,7 @@ def agent_main(
             n=params.stages,
             timeout=rt.timeout_s,
             measurements=external,
-            telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
+            telemetry_cache=rt.telemetry_cache,
             hold_when_cut_off=_mode(net) == "client",
             rejoin=rejoin,
         )
@@ -301,7 +388,7 @@ def agent_main(
             clock = _clock(rt, epoch)
             if hb is not None:
                 hb.waiting(rt.ready_timeout_s, "a neighbour's step")
-            start = _rejoin_step(transport, rt, clock, cfg.run.steps)
+            start = _rejoin_step(transport, rt, clock, rt.steps)
         else:
             if hb is not None:
                 hb.waiting(rt.ready_timeout_s, "the neighbours")
@@ -316,10 +403,10 @@ def agent_main(
             if wait_go and hb is not None:
                 hb.waiting(rt.ready_timeout_s, "the launcher's GO")
             clock = _clock(rt, _wait_go() if wait_go else None)
-        burst = rt.burst and GilbertElliott(**rt.burst.model_dump())
+        burst = rt.burst and GilbertElliott(**rt.burst)
         shim = FaultShim(
             transport,
-            seed=cfg.run.seed,
+            seed=rt.seed,
             drop_prob=dict(neighbours),
             model=params.drop_model,
             latency=rt.latency,
@@ -328,7 +415,7 @@ def agent_main(
         if feed is not None:
             sensor = feed
         else:
-            sensor = SimulatedSensor(params, agent_id, cfg.run.seed)
+            sensor = SimulatedSensor(params, agent_id, rt.seed)
             for m in range(start):  # the simulated world went on while this agent was down
                 sensor.read(m)
                 sensor.advance(m)
@@ -339,7 +426,7 @@ def agent_main(
             shim,
             clock,
             sensor,
-            cfg.run.steps,
+            rt.steps,
             telemetry_every=rt.telemetry_every,
             start=start,
             heartbeat=hb,
@@ -378,7 +465,7 @@ def agent_main(
 
 
 def _rejoin_step(
-    transport: ZenohTransport, rt: cfg_mod.RuntimeConfig, clock: Clock, steps: int
+    transport: ZenohTransport, rt: AgentSpec, clock: Clock, steps: int
 ) -> int:
     """The step a restarted agent starts at: the earliest of its neighbours' newest published steps
     (lockstep), or the step after the one the common clock is in (realtime)."""
@@ -429,6 +516,8 @@ def monitor_main(
     ``heartbeat_s`` seconds (its step: the steps complete from every agent).  Returns the
     assembler and whether the run was complete.
     """
+    from dat_runtime.config import telemetry_cache_batches
+
     rt = cfg.runtime
     keys.validate_run(rt.run)
     steps = cfg.run.steps
@@ -601,7 +690,7 @@ def monitor_main(
                 "monitor_starts": tally.starts,
                 "records_from_journal": tally.from_journal,
                 "records_recovered": tally.recovered,
-                "telemetry_cache_batches": cfg_mod.telemetry_cache_batches(cfg),
+                "telemetry_cache_batches": telemetry_cache_batches(cfg),
             },
         },
         all_stages=all_stages,
