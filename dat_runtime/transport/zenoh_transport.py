@@ -156,6 +156,7 @@ def make_config(
     connect_timeout_ms: int = 10_000,
     retry_period_ms: tuple[int, int] = (100, 1_000),
     lease_ms: int | None = None,
+    shm_optimization: bool | None = None,
     options: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
     """Build a ``zenoh.Config`` from typed arguments.
@@ -170,6 +171,10 @@ def make_config(
       (a client started before its router would otherwise exit at once), off otherwise.
     - ``lease_ms``: session lease; a hung peer's liveliness token disappears after it (10 s
       default in Zenoh; 1 s makes a stuck neighbour count as gone quickly).
+    - ``shm_optimization``: Zenoh's copying of payloads ≥ 3 KB into a shared-memory pool for
+      processes on one host.  None turns it off without a config file and keeps the file's setting
+      with one: our payloads are a few KB at most (a batch of n = 100 telemetry is 8 KB), and the
+      16 MiB pool would add 16 MB to each process's resident memory.
     - ``options``: any further ``{"path/in/config": value}`` pairs (values as Python objects).
 
     Raises ConfigError for invalid values (Zenoh rejects unknown keys).
@@ -190,6 +195,10 @@ def make_config(
         multicast_scouting = False
     if multicast_scouting is not None:
         _insert(config, "scouting/multicast/enabled", bool(multicast_scouting))
+    if shm_optimization is None and config_file is None:
+        shm_optimization = False
+    if shm_optimization is not None:
+        _insert(config, "transport/shared_memory/transport_optimization/enabled", shm_optimization)
     if listen:
         _insert(config, "listen/endpoints", list(listen))
     if connect:
