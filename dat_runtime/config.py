@@ -249,9 +249,10 @@ class RuntimeConfig(_Model):
     start_at: float | None = None
     """Realtime: the common start time (Unix seconds) of agents started on their own; ``run``
     sets it for the agents it starts."""
-    kalman: Literal["filterpy", "numpy"] = "filterpy"
-    """The agent's Kalman filter: filterpy's KalmanFilter, or the same eq4-4 in numpy (an agent
-    process without SciPy, about half the memory)."""
+    kalman: Literal["filterpy", "numpy"] = "numpy"
+    """The agent process's Kalman filter: eq4-4 in numpy (the default; tests hold it equal to
+    filterpy's KalmanFilter to 1e-12), or filterpy's KalmanFilter itself, whose import loads SciPy
+    and more than doubles an agent's memory (about 50 → 120 MB resident)."""
 
 
 class SimulateConfig(_Model):
