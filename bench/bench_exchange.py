@@ -49,6 +49,7 @@ class ExchangeResult:
     steps_per_s_median: float
     rss_mb: tuple[float, ...]  # resident memory of each agent process after the run
     lost: int  # network losses over all links (0 expected)
+    cpu_us_per_step: tuple[float, ...] = ()  # each agent's main-thread CPU time per step
 
     def row(self) -> str:
         """One line of the results table."""
@@ -56,7 +57,8 @@ class ExchangeResult:
         return (
             f"K={self.k:<3d} n={self.n:<4d} steps={self.steps:<6d} "
             f"{self.steps_per_s:8.0f} steps/s (median agent {self.steps_per_s_median:.0f})  "
-            f"RSS {rss:.1f} MB/process (max {max(self.rss_mb):.1f})  lost={self.lost}"
+            f"RSS {rss:.1f} MB/process (max {max(self.rss_mb):.1f})  lost={self.lost}  "
+            f"main thread {statistics.mean(self.cpu_us_per_step):.0f} µs CPU/step"
         )
 
 
@@ -80,7 +82,6 @@ def _child(argv: list[str]) -> int:
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--ports", required=True)
     ap.add_argument("--run", required=True)
-    ap.add_argument("--poll-max", type=float, required=True)
     a = ap.parse_args(argv)
     ports = [int(p) for p in a.ports.split(",")]
     i = a.agent
@@ -98,23 +99,24 @@ def _child(argv: list[str]) -> int:
         neighbours=neighbours,
         n=a.n,
         timeout=10.0,
-        poll=(1e-5, a.poll_max),
     ) as t:
         t.wait_ready(60)
         for m in range(WARMUP):
             t.publish(m, payload)
             t.collect(m)
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.thread_time()
         for m in range(WARMUP, WARMUP + a.steps):
             t.publish(m, payload)
             t.collect(m)
         elapsed = time.perf_counter() - start
+        cpu = 1e6 * (time.thread_time() - cpu0) / a.steps
         lost = sum(c.lost for c in t.counters().values())
         rss = _rss_mb()
         # stay until the neighbours are done too, so none sees this agent vanish mid-run
         t.publish(WARMUP + a.steps, payload)
         t.collect(WARMUP + a.steps)
-    print(json.dumps({"agent": i, "rate": a.steps / elapsed, "rss_mb": rss, "lost": lost}))
+    report = {"agent": i, "rate": a.steps / elapsed, "rss_mb": rss, "lost": lost, "cpu_us": cpu}
+    print(json.dumps(report))
     return 0
 
 
@@ -124,12 +126,11 @@ def bare_exchange(
     steps: int | None = None,
     *,
     timeout_s: float = 120.0,
-    poll_max_s: float = 5e-4,
 ) -> ExchangeResult:
     """Run one bare exchange of ``k`` processes with ``n``-stage payloads; see the module doc.
 
-    ``steps`` defaults to a count that takes a few seconds on a small machine; ``poll_max_s`` is
-    the transport's longest sleep between polls while it waits (its ``poll`` argument).
+    ``steps`` defaults to a count that takes a few seconds on a small machine.  The transport has
+    its defaults, as in an agent process: the comparison with ``dat-runtime run`` is like for like.
     """
     from dat_runtime.transport.zenoh_transport import free_tcp_ports
 
@@ -152,8 +153,6 @@ def bare_exchange(
         ",".join(map(str, ports)),
         "--run",
         run,
-        "--poll-max",
-        str(poll_max_s),
     ]
     children: list[subprocess.Popen[str]] = []
     try:
@@ -192,6 +191,7 @@ def bare_exchange(
         steps_per_s_median=statistics.median(rates),
         rss_mb=tuple(r["rss_mb"] for r in reports),
         lost=sum(r["lost"] for r in reports),
+        cpu_us_per_step=tuple(r["cpu_us"] for r in reports),
     )
 
 

@@ -2,8 +2,10 @@
 
 Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
 
-- FIFO-channel subscribers on each neighbour's ``predicted`` key, declared first;
-- a FIFO-channel liveliness subscriber on ``dat/<run>/alive/*`` (with history);
+- subscribers on each neighbour's ``predicted`` key, declared first, whose callback queues the
+  payload and wakes :meth:`ZenohTransport.collect` (no polling: it sleeps until a message, a
+  liveliness change or an answer arrives, or until a periodic re-check);
+- a liveliness subscriber on ``dat/<run>/alive/*`` (with history), queued and waking the same way;
 - optionally (``measurements=True``) a FIFO-channel subscriber on its own ``measurement`` key,
   drained by :meth:`ZenohTransport.drain_measurements`;
 - publishers on its own ``predicted`` and ``telemetry`` keys with ``CongestionControl.BLOCK``
@@ -21,8 +23,8 @@ publisher has matching subscribers (a put right after a remote subscriber appear
 ``wait_telemetry_ready(timeout)`` waits for the monitor's liveliness token, declared after its
 telemetry subscriber (early telemetry would be recovered from the cache anyway).
 
-``collect(m)`` (lockstep) drains the subscribers and waits, polling with a short back-off, until
-every live neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
+``collect(m)`` (lockstep) takes what was queued and waits, woken by each arrival, until every live
+neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
 SIGKILL: ~ms; a hung process or a cut link: after the session lease) or that stays silent for
 ``timeout`` seconds is given up on for this step and counted as ``lost``.  After a token disappears
 its sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
@@ -70,11 +72,11 @@ waited for as if it were live and silent, also during 1 s after the router is ba
 come back a moment after it).  In peer mode a vanished token cannot be told apart from
 a lost link, so there it always means gone.
 
-Back-pressure: samples wait in bounded FIFO channels (``capacity`` per neighbour) until the next
-``collect`` drains them, and publishers BLOCK.  A transport left open without collecting will,
-after ``capacity`` steps plus what the socket buffers hold, stall its neighbours' publishers
-(checked: with capacity 4 and 800-byte payloads the sender blocked after ~4800 puts); close it
-when the agent stops.
+Back-pressure: predictions wait in a bounded queue (``capacity`` per neighbour) until the next
+``collect`` takes them; a full queue blocks the Zenoh thread that delivers (as a full FIFO channel
+does), and publishers BLOCK.  A transport left open without collecting will, after ``capacity``
+steps plus what the socket buffers hold, stall its neighbours' publishers; close it when the agent
+stops.
 
 Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
 agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
@@ -90,6 +92,7 @@ from __future__ import annotations
 
 import json
 import math
+import queue
 import socket
 import time
 from collections import deque
@@ -237,7 +240,7 @@ class ZenohTransport:
         timeout: float = 5.0,
         window: int = 1024,
         capacity: int = 1024,
-        poll: tuple[float, float] = (1e-5, 5e-4),
+        recheck: float = 0.005,
         gone_grace: float = 0.1,
         measurements: bool = False,
         own_session: bool = False,
@@ -264,7 +267,7 @@ class ZenohTransport:
         self._n = n
         self.timeout = float(timeout)
         self._window = window
-        self._poll = poll
+        self._recheck = float(recheck)  # the longest collect sleeps between looks at its timers
         self._counters = {j: LinkCounters() for j in nb}
         self._pending: dict[int, dict[int, NDArray[np.float64]]] = {j: {} for j in nb}
         self._alive: set[int] = set()
@@ -280,6 +283,11 @@ class ZenohTransport:
         self._answered_at: dict[int, float] = {}  # j -> when an answer from j last came in
         self._seen: set[int] = set()  # neighbours whose token was seen at least once
         self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
+        # (j, payload) of each prediction, queued by the subscribers' callbacks (Zenoh threads), and
+        # None for a liveliness change or an answer (kept apart): collect sleeps on this queue
+        self._inbox: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
+        self._live_queue: deque[zenoh.Sample] = deque()
+        self._inbox_cap = capacity * max(1, len(nb))
         self._last_answer: dict[int, deque[bytes]] = {}  # j -> the newest answers j gave
         self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
         # steps lately taken from answers, whose copies on the key may still come
@@ -299,14 +307,15 @@ class ZenohTransport:
         block = zenoh.CongestionControl.BLOCK
         try:
             self._subs = {
-                j: session.declare_subscriber(keys.predicted(run, j), fifo(capacity)) for j in nb
+                j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                for j in nb
             }
             if measurements:
                 self._meas_sub = session.declare_subscriber(
                     keys.measurement(run, agent), fifo(capacity)
                 )
             self._live_sub = session.liveliness().declare_subscriber(
-                keys.all_alive(run), fifo(capacity), history=True
+                keys.all_alive(run), self._on_liveliness, history=True
             )
             self._pub = session.declare_publisher(
                 keys.predicted(run, agent), congestion_control=block
@@ -486,16 +495,18 @@ class ZenohTransport:
             raise TransportError("collect on a closed transport")
         self._step = step
         start = time.monotonic()
-        first, top = self._poll
-        pause = 0.0
         waiting = self._neighbours
         while True:
             # liveliness first, then the queues: a message sent just before its sender's exit
             # is still taken
             self._poll_liveliness()
             self._take_answers()
+            self._drain()
             now = time.monotonic()
-            waiting = [j for j in waiting if not self._drain(j) and self._waits_for(j, start, now)]
+            pending = self._pending
+            waiting = [
+                j for j in waiting if step not in pending[j] and self._waits_for(j, start, now)
+            ]
             if not waiting or (deadline is not None and now >= deadline):
                 break
             for j in waiting:  # in-step neighbours are not asked: the ordinary path stays as it was
@@ -504,10 +515,15 @@ class ZenohTransport:
                     and now - max(start, self._asked.get(j, -math.inf)) >= self._ask_every
                 ):
                     self._ask(j)
-            pause = min(max(pause * 2.0, first), top)
+            wait = self._recheck
             if deadline is not None:
-                pause = min(pause, deadline - now)
-            time.sleep(max(pause, 0.0))
+                wait = min(wait, deadline - now)
+            try:  # until something arrives (or a timer may have run out)
+                item = self._inbox.get(timeout=max(wait, 0.0))
+            except queue.Empty:
+                continue
+            if item is not None:
+                self._take(*item, answer=False)
         inbox: Inbox = {}
         for j in self._neighbours:
             pending = self._pending[j]
@@ -615,12 +631,28 @@ class ZenohTransport:
 
     # -- internals -------------------------------------------------------------------------------
 
-    def _drain(self, j: int) -> bool:
-        """Take every queued sample of neighbour j; True if j's current-step message is in."""
-        sub = self._subs[j]
-        while (sample := sub.try_recv()) is not None:
-            self._take(j, sample.payload.to_bytes(), answer=False)
-        return self._step in self._pending[j]
+    def _on_prediction(self, j: int) -> Callable[[zenoh.Sample], None]:
+        """The callback of j's prediction subscriber (runs on a Zenoh thread)."""
+        inbox, cap = self._inbox, self._inbox_cap
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            while inbox.qsize() >= cap and not self._closed:
+                time.sleep(0.001)  # back-pressure: hold the delivering thread until collect takes
+            inbox.put((j, sample.payload.to_bytes()))
+
+        return on_sample
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        self._live_queue.append(sample)
+        self._inbox.put(None)  # wakes collect
+
+    def _drain(self) -> None:
+        """Take every queued prediction, in arrival order."""
+        inbox = self._inbox
+        for _ in range(inbox.qsize()):  # one consumer: all of these are there
+            item = inbox.get_nowait()
+            if item is not None:
+                self._take(*item, answer=False)
 
     def _take(self, j: int, payload: bytes, *, answer: bool) -> None:
         """One payload from j: a sample of its prediction key, or its answer to our query."""
@@ -708,15 +740,17 @@ class ZenohTransport:
     def _ask(self, j: int) -> None:
         """Ask j for its newest prediction; the answer arrives through ``_answers``."""
         self._asked[j] = time.monotonic()
-        answers = self._answers
+        answers, inbox = self._answers, self._inbox
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                answers.append((j, reply.ok.payload.to_bytes()))
+                inbox.put(None)  # wakes collect
+
         try:
             self._session.get(
                 keys.latest(self._run, j),
-                lambda reply: (
-                    answers.append((j, reply.ok.payload.to_bytes()))
-                    if reply.ok is not None
-                    else None
-                ),
+                on_reply,
                 consolidation=zenoh.ConsolidationMode.NONE,  # every payload, not the newest
                 timeout=max(1.0, 5 * self._ask_every),
             )
@@ -742,7 +776,9 @@ class ZenohTransport:
     def _poll_liveliness(self) -> bool:
         """Apply queued liveliness changes; True if any neighbour's state changed."""
         changed = False
-        while (sample := self._live_sub.try_recv()) is not None:
+        queue = self._live_queue
+        while queue:
+            sample = queue.popleft()
             try:
                 j = keys.agent_of(str(sample.key_expr), self._run)
             except CodecError:
