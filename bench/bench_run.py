@@ -6,10 +6,11 @@
 For each case the bare lockstep exchange (bench/bench_exchange.py: the same number of processes
 on the same path graph, the same payload size, no algorithm) is measured first, then a real
 ``dat-runtime run`` of the paper's algorithm on a path graph of N agents.  Each agent reports its
-steady step rate (after a warm-up) and its memory when it ends; the run's rate is the slowest
-agent's, as in the bare exchange.  Printed for the two Kalman filters an agent can run (filterpy,
-which loads SciPy, and the numpy one): the rate, its ratio to the bare exchange (target ≥ 0.6)
-and the memory per agent process (target ≤ 60 MB resident).
+steady step rate (after a warm-up), its main thread's CPU time per step and its memory when it
+ends; the run's rate is the slowest agent's, as in the bare exchange.  Printed for the two Kalman
+filters an agent can run (numpy, the default, and filterpy, which loads SciPy): the rate, its
+ratio to the bare exchange (target ≥ 0.6), the CPU time per step and the memory per agent
+process (target ≤ 60 MB resident).
 """
 
 from __future__ import annotations
@@ -29,12 +30,16 @@ if str(ROOT) not in sys.path:
 from bench.bench_exchange import bare_exchange  # noqa: E402
 
 _AGENT = re.compile(
-    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s, RSS ([\d.]+) MB, USS ([\d.]+) MB"
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread\), "
+    r"RSS ([\d.]+) MB, USS ([\d.]+) MB"
 )
 
 
-def run_rate(n_agents: int, stages: int, steps: int, kalman: str) -> tuple[float, float, float]:
-    """(slowest agent's steps/s, mean RSS MB, mean USS MB per agent) of one ``dat-runtime run``."""
+def run_rate(
+    n_agents: int, stages: int, steps: int, kalman: str
+) -> tuple[float, float, float, float]:
+    """(slowest agent's steps/s, mean main-thread µs CPU per step, mean RSS MB, mean USS MB per
+    agent) of one ``dat-runtime run``."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [
             sys.executable,
@@ -66,6 +71,7 @@ def run_rate(n_agents: int, stages: int, steps: int, kalman: str) -> tuple[float
         min(float(r[2]) for r in rows),
         statistics.mean(float(r[3]) for r in rows),
         statistics.mean(float(r[4]) for r in rows),
+        statistics.mean(float(r[5]) for r in rows),
     )
 
 
@@ -74,19 +80,24 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     cases = [(4, 10, 3000), (4, 100, 3000), (16, 10, 1000)]
-    print("steps/s of the slowest agent; memory per agent process (RSS, and USS = not shared)")
-    print(f"{'case':<13}{'bare':>7} | {'run, filterpy KF':>30} | {'run, numpy KF':>30}")
+    print(
+        "steps/s of the slowest agent (ratio to the bare exchange), main-thread CPU µs per step, "
+        "memory per agent process (RSS/USS MB; USS = not shared)"
+    )
+    print(f"{'case':<13}{'bare':>14} | {'run, numpy KF (default)':>36} | {'run, filterpy KF':>36}")
     for n_agents, stages, steps in cases:
         if args.quick:
             steps //= 5
         bare = bare_exchange(k=n_agents, n=stages, steps=steps)
+        bare_cpu = statistics.mean(bare.cpu_us_per_step)
         cells = []
-        for kalman in ("filterpy", "numpy"):
-            rate, rss, uss = run_rate(n_agents, stages, steps, kalman)
-            cells.append(f"{rate:6.0f} ({rate / bare.steps_per_s:4.2f}×) {rss:5.1f}/{uss:4.1f} MB")
+        for kalman in ("numpy", "filterpy"):
+            rate, cpu, rss, uss = run_rate(n_agents, stages, steps, kalman)
+            ratio = rate / bare.steps_per_s
+            cells.append(f"{rate:5.0f} ({ratio:4.2f}×) {cpu:4.0f} µs {rss:5.1f}/{uss:4.1f} MB")
         print(
-            f"N={n_agents:<3d} n={stages:<4d}{bare.steps_per_s:>7.0f} | {cells[0]:>30} | "
-            f"{cells[1]:>30}",
+            f"N={n_agents:<3d} n={stages:<4d}{bare.steps_per_s:>6.0f} {bare_cpu:4.0f} µs | "
+            f"{cells[0]:>36} | {cells[1]:>36}",
             flush=True,
         )
 

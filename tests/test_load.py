@@ -13,7 +13,8 @@ from .test_run import cli
 pytestmark = pytest.mark.slow
 
 _AGENT = re.compile(
-    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s, RSS ([\d.]+) MB, USS [\d.]+ MB "
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \(\S+ µs CPU per step in the main thread\), "
+    r"RSS ([\d.]+) MB, USS [\d.]+ MB "
     r"\(RSS after warm-up ([\d.]+) MB\); received (\d+), injected drops (\d+), lost (\d+), "
     r"late (\d+), invalid (\d+)"
 )

@@ -36,6 +36,7 @@ class AgentResult:
     steps_per_s: float  # steady rate: from the end of the warm-up (a tenth, at most 100 steps)
     rss_warm_mb: float  # resident memory at the end of the warm-up (Linux; NaN elsewhere)
     start: int = 0  # the first step run (> 0 for a restarted agent that rejoined)
+    cpu_us_per_step: float = float("nan")  # the main thread's CPU time per step, after warm-up
 
 
 def run_agent(
@@ -61,6 +62,7 @@ def run_agent(
     warmup = start + min(100, (steps - start) // 10)
     rss_warm = float("nan")
     t_warm = time.perf_counter()
+    cpu_warm = time.thread_time()
     batch: list = []
     first = start
     delivered = dict.fromkeys(transport.neighbours, 0)  # predictions the algorithm used, per j
@@ -75,6 +77,7 @@ def run_agent(
                 break
             if m == warmup:
                 t_warm = time.perf_counter()
+                cpu_warm = time.thread_time()
                 rss_warm = rss_mb()
             z, r = sensor.read(m)
             outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
@@ -100,9 +103,11 @@ def run_agent(
                 first, telemetry.pack(batch, total(transport.counters()), links())
             )
     elapsed = time.perf_counter() - t_warm
-    rate = (done - warmup) / elapsed if done > warmup and elapsed > 0 else float("nan")
+    timed = done - warmup
+    rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")
+    cpu = 1e6 * (time.thread_time() - cpu_warm) / timed if timed > 0 else float("nan")
     return AgentResult(
-        done - start, total(transport.counters()), clock.overruns, rate, rss_warm, start
+        done - start, total(transport.counters()), clock.overruns, rate, rss_warm, start, cpu
     )
 
 
