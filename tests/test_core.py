@@ -117,3 +117,43 @@ def test_modes_publish_what_they_decide_from() -> None:
         else:
             np.testing.assert_allclose(out, agent.x)
         assert agent.r_est == (0.0 if mode.uses_kalman else 2.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    k0=st.integers(0, 20_000),
+    length=st.integers(0, 40),
+    chunk=st.integers(1, 64),
+)
+def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) -> None:
+    """The agent's chunked v(k) is the schedule's own, value for value (bit-equal), across chunk
+    boundaries and for windows longer than a chunk."""
+    from dat_runtime.core.reference import Exponential, Schedule, ScheduleCache, Window
+
+    schedule = Schedule((Exponential(0.04, 0.98), Window(0.25, 3, 7)))
+    cache = ScheduleCache(schedule, chunk=chunk)
+    for start in (k0, k0 + 1, max(0, k0 - 3)):  # moving on, then back
+        window = cache.window(start, start + length)
+        np.testing.assert_array_equal(window, schedule.values(np.arange(start, start + length)))
+        assert cache.value(start) == float(schedule.values(np.array([start]))[0])
+
+
+def test_link_counters_copy_total_and_dict() -> None:
+    from dat_runtime.transport.base import LinkCounters, total
+
+    a = LinkCounters(1, 2, 3, 4, 5, 6, 7, 8)
+    b = a.copy()
+    b.lost += 10
+    assert a.lost == 3 and b.lost == 13
+    assert total({0: a, 1: b}) == LinkCounters(2, 4, 16, 8, 10, 12, 14, 16)
+    assert total({}) == LinkCounters()
+    assert a.as_dict() == {
+        "received": 1,
+        "injected_drops": 2,
+        "lost": 3,
+        "late": 4,
+        "invalid": 5,
+        "gone": 6,
+        "back": 7,
+        "recovered": 8,
+    }

@@ -68,6 +68,31 @@ class Schedule:
         return float(sum(term.total() for term in self.terms))
 
 
+class ScheduleCache:
+    """v(k) of one schedule for one agent's steps, computed a chunk of steps at a time (the same
+    values, elementwise, as :meth:`Schedule.values`; an agent needs a few per step, and numpy's
+    per-call cost would dominate)."""
+
+    def __init__(self, schedule: Schedule, chunk: int = 4096) -> None:
+        self._schedule = schedule
+        self._chunk = chunk
+        self._k0 = 0
+        self._v = schedule.values(np.arange(chunk))
+
+    def window(self, k0: int, k1: int) -> NDArray[np.float64]:
+        """v(k) for k in [k0, k1) (a view when it lies in the current chunk)."""
+        if not (self._k0 <= k0 and k1 <= self._k0 + self._chunk):
+            if k1 - k0 > self._chunk:
+                return self._schedule.values(np.arange(k0, k1))
+            self._k0 = k0
+            self._v = self._schedule.values(np.arange(k0, k0 + self._chunk))
+        return self._v[k0 - self._k0 : k1 - self._k0]
+
+    def value(self, k: int) -> float:
+        """v(k)."""
+        return float(self.window(k, k + 1)[0])
+
+
 def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:
     """v_i(k) for k in [k0, k1) and every agent i, shape (k1 − k0, N); shared schedules once."""
     out = np.zeros((k1 - k0, len(schedules)))
@@ -121,7 +146,7 @@ class ReferenceModel:
         n_v, _ = self.noise(k) if noise is None else noise
         return self._h * self.r + n_v
 
-    def advance(self, k: int, v_k: NDArray[np.float64], noise: tuple | None = None) -> None:
+    def advance(self, k: int, v_k: float | NDArray[np.float64], noise: tuple | None = None) -> None:
         """r(k+1) = r(k) + v(k) + w(k)  (eq3-4)."""
         _, n_w = self.noise(k) if noise is None else noise
         self.r += v_k

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from dat_runtime.core.network import agent_sensor
 from dat_runtime.core.params import Params
+from dat_runtime.core.reference import ScheduleCache
 
 __all__ = ["SimulatedSensor", "ExternalSensor"]
 
@@ -25,7 +24,7 @@ class SimulatedSensor:
 
     def __init__(self, params: Params, agent_id: int, seed: int) -> None:
         self._model = agent_sensor(params, agent_id, seed)
-        self._schedule = params.inputs[agent_id]
+        self._v = ScheduleCache(params.inputs[agent_id])
         self._noise: tuple | None = None
 
     def read(self, m: int) -> tuple[float | None, float]:
@@ -34,7 +33,7 @@ class SimulatedSensor:
         return float(self._model.measure(m, self._noise)[0]), float(self._model.r[0])
 
     def advance(self, m: int) -> None:
-        self._model.advance(m, self._schedule.values(np.array([m])), self._noise)
+        self._model.advance(m, self._v.value(m), self._noise)
 
 
 class ExternalSensor:

@@ -34,7 +34,7 @@ Faults a link lived through (kept by transports that can see them, zero otherwis
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -60,20 +60,21 @@ class LinkCounters:
 
     def as_dict(self) -> dict[str, int]:
         """The counters as a plain dict (for logs and telemetry)."""
-        return asdict(self)
+        return {name: getattr(self, name) for name in _FIELDS}
 
     def copy(self) -> LinkCounters:
         """An independent copy."""
-        return LinkCounters(**asdict(self))
+        return LinkCounters(*[getattr(self, name) for name in _FIELDS])
+
+
+# field names, once: dataclasses.asdict deep-copies, which an agent's per-batch telemetry felt
+_FIELDS = tuple(f.name for f in fields(LinkCounters))
 
 
 def total(counters: Mapping[int, LinkCounters]) -> LinkCounters:
     """Sum of the counters over all links."""
-    out = LinkCounters()
-    for c in counters.values():
-        for name, value in asdict(c).items():
-            setattr(out, name, getattr(out, name) + value)
-    return out
+    cs = list(counters.values())
+    return LinkCounters(*[sum(getattr(c, name) for c in cs) for name in _FIELDS])
 
 
 @runtime_checkable
