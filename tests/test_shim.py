@@ -296,3 +296,57 @@ def test_shim_rejects_bad_settings(kwargs: dict) -> None:
 def test_gilbert_elliott_rejects_bad_probabilities() -> None:
     with pytest.raises(ConfigError):
         GilbertElliott(1.2, 0.1)
+
+
+# -- command channel: the paper's input delay ---------------------------------------------------
+
+
+class _Alone:
+    agent, neighbours = 0, ()
+
+
+@pytest.mark.parametrize("tau", [1, 2, 5])
+def test_command_channel_delays_each_decision_by_exactly_tau(tau: int) -> None:
+    shim = FaultShim(_Alone(), seed=0, tau=tau, stages=2)  # type: ignore[arg-type]
+    line = shim.command
+    assert line is not None and line.tau == tau
+    applied = []
+    for m in range(20):
+        applied.append(line.applied.copy())
+        line.push(np.array([m, -m], dtype=float))  # u(m+τ), decided at m
+    for m, u in enumerate(applied):
+        expected = [0.0, 0.0] if m < tau else [m - tau, -(m - tau)]
+        np.testing.assert_array_equal(u, expected)
+
+
+def test_no_command_channel_without_delay_and_a_bad_delay_is_refused() -> None:
+    assert FaultShim(_Alone(), seed=0, tau=0).command is None  # type: ignore[arg-type]
+    for tau in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="tau"):
+            FaultShim(_Alone(), seed=0, tau=tau)  # type: ignore[arg-type]
+
+
+def test_agent_decisions_go_through_the_shims_command_channel() -> None:
+    """An agent given the shim's line uses it (and nothing else) as its input delay: same
+    trajectory as with a line of its own, and a line of the wrong delay or size is refused."""
+    from dat_runtime.core.agent import AgentCore
+
+    from .conftest import paper
+
+    params = paper()
+    shim = FaultShim(_Alone(), seed=0, tau=params.tau, stages=params.stages)  # type: ignore[arg-type]
+    a = AgentCore(params, 1, kalman="numpy", command=shim.command)
+    b = AgentCore(params, 1, kalman="numpy")
+    assert a.line is shim.command and b.line is not shim.command
+    rng = np.random.default_rng(4)
+    for m in range(60):
+        z = float(rng.normal(2.0, 1.0))
+        inbox = {0: rng.normal(size=params.stages), 2: None}
+        np.testing.assert_array_equal(a.predict(m, z), b.predict(m, z))
+        a.decide_and_apply(m, inbox)
+        b.decide_and_apply(m, inbox)
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(shim.command.pending(), b.line.pending())
+    wrong = FaultShim(_Alone(), seed=0, tau=params.tau + 1, stages=params.stages)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="command channel"):
+        AgentCore(params, 1, command=wrong.command)

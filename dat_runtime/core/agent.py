@@ -19,6 +19,7 @@ from dat_runtime.core.algorithm import decide, predict_reference, predict_state
 from dat_runtime.core.delay import DelayLine
 from dat_runtime.core.kalman import NumpyScalarKalman, ScalarKalman
 from dat_runtime.core.params import Mode, Params
+from dat_runtime.core.reference import ScheduleCache
 
 __all__ = ["AgentCore"]
 
@@ -27,14 +28,23 @@ class AgentCore:
     """The state of agent ``i`` and its two per-step operations."""
 
     def __init__(
-        self, params: Params, agent_id: int, mode: Mode = Mode.FULL, kalman: str = "filterpy"
+        self,
+        params: Params,
+        agent_id: int,
+        mode: Mode = Mode.FULL,
+        kalman: str = "filterpy",
+        command: DelayLine | None = None,
     ) -> None:
-        """``kalman``: ``filterpy`` (default) or ``numpy`` (the same eq4-4 without SciPy)."""
+        """``kalman``: ``filterpy`` (default) or ``numpy`` (the same eq4-4 without SciPy).
+
+        ``command``: the τ-step command channel decisions go through to the plant (a fault shim's
+        ``command``, DESIGN §3); by default the agent has its own.
+        """
         i = agent_id
         self.id = i
         self.mode = mode
         self._p = params
-        self._schedule = params.inputs[i]
+        self._v_cache = ScheduleCache(params.inputs[i])
         self._h = float(params.h[i])
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
         self.x_hat1 = params.x_hat0[i].astype(np.float64).copy()  # x̂_i(m|m−1)
@@ -47,13 +57,23 @@ class AgentCore:
             float(params.phi[i]),
             float(params.psi[i]),
         )
-        self.line = DelayLine(params.tau, (params.stages,)) if params.tau > 0 else None
+        if command is None and params.tau > 0:
+            command = DelayLine(params.tau, (params.stages,))
+        elif command is not None and (command.tau, command.applied.shape) != (
+            params.tau,
+            (params.stages,),
+        ):
+            raise ValueError(
+                f"command channel of delay {command.tau} and shape {command.applied.shape}, the "
+                f"run has tau = {params.tau} and {params.stages} stages"
+            )
+        self.line = command  # decisions in flight to the plant: u(m) … u(m+τ−1)
         self.r_est = float("nan")  # the reference value decisions use at step m (r̂(m) or z/h)
         self.x_out = self.x.copy()  # what was published at step m
         self._r_out = float("nan")
 
     def _v(self, k0: int, k1: int) -> NDArray[np.float64]:
-        return self._schedule.values(np.arange(k0, k1))
+        return self._v_cache.window(k0, k1)
 
     def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
         """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m).
@@ -68,7 +88,7 @@ class AgentCore:
             elif self.r_est != self.r_est:  # nothing measured yet: start from the initial estimate
                 self.r_est = self.kf.r_hat
         elif m >= 1:
-            self.r_est = self.kf.step(float(self._v(m - 1, m)[0]), z)  # eq4-4
+            self.r_est = self.kf.step(self._v_cache.value(m - 1), z)  # eq4-4
         else:
             self.r_est = self.kf.r_hat  # r̂(0): the configured initial estimate
         if self.mode.uses_predictor and tau > 0:

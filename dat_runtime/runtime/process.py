@@ -411,6 +411,8 @@ def agent_main(
             model=params.drop_model,
             latency=rt.latency,
             burst=burst,
+            tau=params.tau,
+            stages=params.stages,
         )
         if feed is not None:
             sensor = feed
@@ -422,7 +424,7 @@ def agent_main(
         if hb is not None and isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + step_bound, "the start time")
         result = run_agent(
-            AgentCore(params, agent_id, mode, kalman=rt.kalman),
+            AgentCore(params, agent_id, mode, kalman=rt.kalman, command=shim.command),
             shim,
             clock,
             sensor,
@@ -464,9 +466,7 @@ def agent_main(
     return result
 
 
-def _rejoin_step(
-    transport: ZenohTransport, rt: AgentSpec, clock: Clock, steps: int
-) -> int:
+def _rejoin_step(transport: ZenohTransport, rt: AgentSpec, clock: Clock, steps: int) -> int:
     """The step a restarted agent starts at: the earliest of its neighbours' newest published steps
     (lockstep), or the step after the one the common clock is in (realtime)."""
     transport.wait_ready(rt.ready_timeout_s, any_neighbour=True)

@@ -1,6 +1,16 @@
-"""Fault shim: wraps any Transport and injects the paper's packet drops on neighbour channels.
+"""Fault shim: wraps any Transport; the paper's input delay and packet drops live here.
 
-DESIGN §3.  For receiver i and each neighbour j, the message handed to the agent at step m is
+DESIGN §3.  Two kinds of channel pass through the shim, so the same agent code runs clean or
+faulty:
+
+- the **command channel** (decision → plant): ``command``, a τ-step delay line
+  (:class:`~dat_runtime.core.delay.DelayLine`): a decision u(m+τ) pushed at step m reaches the
+  plant at step m+τ (eq3-1).  The agent's predictor reads what is in flight from the same line
+  (eq4-3 needs u(m+1) … u(m+τ−1): the controller knows what it has sent), so
+  :class:`~dat_runtime.core.agent.AgentCore` is given this line instead of keeping its own.
+- the **neighbour channels** (predictions between agents), below.
+
+For receiver i and each neighbour j, the message handed to the agent at step m is
 kept only if θ_ij(m) = 1 (eq3-2), with θ drawn counter-based by :mod:`dat_runtime.core.drops`
 from (seed, trial, i, j, m) — so every process and the simulator see the same θ without talking.
 The draw is made whether or not the inner transport delivered the message; ``injected_drops``
@@ -35,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dat_runtime.core import drops, rng
+from dat_runtime.core.delay import DelayLine
 from dat_runtime.errors import ConfigError
 from dat_runtime.transport.base import Inbox, LinkCounters, Transport
 
@@ -129,11 +140,19 @@ class FaultShim:
         trial: int = 0,
         latency: int = 0,
         burst: GilbertElliott | None = None,
+        tau: int = 0,
+        stages: int = 1,
     ) -> None:
+        """``tau``, ``stages``: the command channel's delay and the size of a decision (n);
+        ``tau = 0`` is no command channel (``command`` is None: decisions apply at once)."""
         if model not in _MODEL_ID:
             raise ConfigError(f"unknown drop model {model!r}")
         if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
             raise ConfigError(f"latency must be an integer number of steps >= 0, got {latency!r}")
+        if isinstance(tau, bool) or not isinstance(tau, int) or tau < 0:
+            raise ConfigError(f"tau must be an integer number of steps >= 0, got {tau!r}")
+        # the paper's input delay (eq3-1): what the plant applies at m is what was sent at m − τ
+        self.command: DelayLine | None = DelayLine(tau, (stages,)) if tau > 0 else None
         self._inner = inner
         self._agent = inner.agent
         self._neighbours = tuple(inner.neighbours)
@@ -197,12 +216,12 @@ class FaultShim:
                 del self._held[s]
         else:
             source = inbox
-        # eq3-2: θ_ij(m) = 1 with probability 1 − p_ij
-        keep = self.theta(step)
+        # eq3-2: θ_ij(m) = 1 with probability 1 − p_ij (as theta(), without numpy: a few links)
+        keep = drops.delivered_ints(self._key_ints, self._thresh, step)
         if self._burst is not None:
-            keep &= self._burst.advance(step)
+            keep = [k and b for k, b in zip(keep, self._burst.advance(step).tolist(), strict=True)]
         out: Inbox = {}
-        for j, k in zip(self._neighbours, keep.tolist(), strict=True):
+        for j, k in zip(self._neighbours, keep, strict=True):
             if not k:
                 self._injected[j] += 1
                 out[j] = None
