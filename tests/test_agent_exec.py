@@ -123,7 +123,8 @@ def test_the_agent_runs_lean_in_the_same_process_under_the_same_command_line() -
         assert lean, proc.stderr.read() if proc.poll() is not None else "no lean stage"
         time.sleep(0.5)  # it goes on waiting for agent 1 (nobody starts it)
         maps = _maps(proc.pid)
-        assert "zenoh.abi3.so" in maps and "_pydantic_core" not in maps and "site-packages/scipy/" not in maps
+        assert "zenoh.abi3.so" in maps and "_pydantic_core" not in maps
+        assert "site-packages/scipy/" not in maps
         cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().split(b"\0")[:-1]
         assert [a.decode() for a in cmdline] == argv
         proc.send_signal(signal.SIGTERM)
