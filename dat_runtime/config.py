@@ -236,8 +236,11 @@ class RuntimeConfig(_Model):
     lease_ms: int = Field(3000, ge=100)
     """Zenoh session lease: a hung process counts as gone after this (too short a lease makes
     busy processes look gone: 1 s was not enough for 32 agents on 2 cores)."""
-    telemetry_every: int = Field(10, ge=1)
-    """Steps per telemetry message to the monitor."""
+    telemetry_every: int | None = Field(None, ge=1)
+    """Steps per telemetry message to the monitor.  Default (see :func:`telemetry_batch`): 50 in
+    lockstep, where a batch is a few tens of milliseconds of a run and the monitor's work per step
+    is half what it is with batches of 10; in realtime the steps of about 0.2 s (10 at the default
+    20 ms period), so the live view lags little."""
     monitor_outage_s: float = Field(30.0, gt=0)
     """How long the monitor may be gone (crashed, restarting) without losing telemetry: an agent
     that has done its steps waits this long for the monitor's receipt before it exits, and a
@@ -537,14 +540,26 @@ def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
     return params
 
 
+def telemetry_batch(cfg: Config) -> int:
+    """Steps per telemetry message (``runtime.telemetry_every``, or its default: see
+    :class:`RuntimeConfig`)."""
+    rt = cfg.runtime
+    if rt.telemetry_every is not None:
+        return rt.telemetry_every
+    if rt.clock == "realtime":
+        return max(1, round(200.0 / rt.period_ms))
+    return 50
+
+
 def telemetry_cache_batches(cfg: Config) -> int:
     """How many telemetry batches an agent keeps for a restarted monitor (``runtime.
     telemetry_cache``, or its default: see :class:`RuntimeConfig`)."""
     rt = cfg.runtime
-    whole_run = -(-cfg.run.steps // rt.telemetry_every)
+    every = telemetry_batch(cfg)
+    whole_run = -(-cfg.run.steps // every)
     if rt.telemetry_cache is not None:
         return rt.telemetry_cache
     if rt.clock == "realtime":
         steps = math.ceil(rt.monitor_outage_s * 1000.0 / rt.period_ms)
-        return min(whole_run, -(-steps // rt.telemetry_every) + 1)
+        return min(whole_run, -(-steps // every) + 1)
     return whole_run

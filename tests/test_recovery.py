@@ -89,6 +89,17 @@ def test_default_cache_covers_the_run_or_the_outage() -> None:
     assert config.telemetry_cache_batches(cfg) == 7
 
 
+def test_default_telemetry_batch_follows_the_clock() -> None:
+    assert config.telemetry_batch(config.load(None, [])) == 50  # lockstep
+    assert config.telemetry_batch(config.load(None, ["runtime.telemetry_every=3"])) == 3
+    rt = "runtime.clock='realtime'"
+    assert config.telemetry_batch(config.load(None, [rt])) == 10  # 0.2 s of 20 ms steps
+    assert config.telemetry_batch(config.load(None, [rt, "runtime.period_ms=100"])) == 2
+    assert config.telemetry_batch(config.load(None, [rt, "runtime.period_ms=500"])) == 1
+    cfg = config.load(None, ["run.steps=1001"])
+    assert config.telemetry_cache_batches(cfg) == 21  # the whole run in batches of 50
+
+
 def _monitor_pid(out: Path) -> int | None:
     found = subprocess.run(
         ["pgrep", "-f", f"dat_runtime monitor {out}"], capture_output=True, text=True
@@ -252,7 +263,11 @@ def test_the_cache_is_bounded_and_what_it_dropped_is_reported(tmp_path: Path) ->
     gets only their last 3 batches; the rest is reported missing, and every agent still exits
     (after ``monitor_outage_s``)."""
     steps, seed, out = 600, 5, tmp_path / "bounded"
-    sets = ("runtime.telemetry_cache=3", "runtime.monitor_outage_s=15")
+    sets = (
+        "runtime.telemetry_cache=3",
+        "runtime.monitor_outage_s=15",
+        "runtime.telemetry_every=10",
+    )
     summary = _monitor_down_until_the_agents_are_done(out, steps, seed, *sets)
     rec, net = summary["recovery"], summary["network"]
     print(f"cache of 3 batches: {rec}, missing {net['missing_telemetry']}")

@@ -247,7 +247,7 @@ class AgentSpec:
             latency=rt.latency,
             burst=None if rt.burst is None else rt.burst.model_dump(),
             lease_ms=rt.lease_ms,
-            telemetry_every=rt.telemetry_every,
+            telemetry_every=cfg_mod.telemetry_batch(cfg),
             telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
             monitor_outage_s=rt.monitor_outage_s,
             kalman=rt.kalman,

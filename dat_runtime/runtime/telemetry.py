@@ -1,7 +1,8 @@
 """Telemetry: what an agent reports to the monitor (codec kind TELEMETRY).
 
-An agent sends one telemetry payload per batch of K consecutive steps (``runtime.telemetry_every``;
-the last batch of a run may be shorter).  The header's step is the batch's first step s; for a run
+An agent sends one telemetry payload per batch of K consecutive steps (``runtime.telemetry_every``,
+by default 50 in lockstep and about 0.2 s of steps in realtime; the last batch of a run may be
+shorter).  The header's step is the batch's first step s; for a run
 with n stages the values are::
 
     K records, one per step s, s+1, …, s+K−1, each of n + 2 values:
