@@ -102,3 +102,22 @@ def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
     assert (asm.rejected, asm.duplicates) == (3, 2)
     assert asm.stages[4, 0, 0] == 4.0 and asm.stages[7, 0, 0] == 4.0
     assert asm.complete_upto() == -1 and asm.missing() == 20 * 4 - 8
+
+
+@pytest.mark.parametrize("agent", [0, 3])
+def test_simulated_sensor_equals_the_reference_model_bit_for_bit(agent: int) -> None:
+    """The agent's scalar sensor draws and steps exactly as the simulator's ReferenceModel row."""
+    from dat_runtime.core.network import agent_sensor
+    from dat_runtime.core.reference import Schedule
+
+    params = paper("reference.h=[1.0, 0.5, 2.0, 1.5]")
+    sensor = SimulatedSensor(params, agent, seed=11)
+    model = agent_sensor(params, agent, seed=11)
+    schedule: Schedule = params.inputs[agent]
+    for m in range(300):
+        z, r = sensor.read(m)
+        noise = model.noise(m)
+        assert z == float(model.measure(m, noise)[0])
+        assert r == float(model.r[0])
+        sensor.advance(m)
+        model.advance(m, schedule.values(np.array([m])), noise)

@@ -68,6 +68,7 @@ class AgentCore:
                 f"run has tau = {params.tau} and {params.stages} stages"
             )
         self.line = command  # decisions in flight to the plant: u(m) … u(m+τ−1)
+        self._cons, self._diff, self._u = (np.zeros(params.stages) for _ in range(3))
         self.r_est = float("nan")  # the reference value decisions use at step m (r̂(m) or z/h)
         self.x_out = self.x.copy()  # what was published at step m
         self._r_out = float("nan")
@@ -104,12 +105,14 @@ class AgentCore:
 
     def decide_and_apply(self, m: int, inbox: Mapping[int, NDArray[np.float64] | None]) -> None:
         """Step m, second half: decide u(m+τ) from the delivered predictions, apply u(m)."""
-        cons = np.zeros_like(self.x_out)
+        x_out, cons, diff = self.x_out, self._cons, self._diff  # buffers: no arrays made per step
+        cons.fill(0.0)
         for j in sorted(inbox):
             x_j = inbox[j]
             if x_j is not None:  # θ_ij(m) = 1
-                cons += self.x_out - x_j
-        u_new = decide(self.x_out, np.float64(self._r_out), cons, self._p.eps, self._p.alpha)
+                cons += np.subtract(x_out, x_j, out=diff)
+        p = self._p
+        u_new = decide(x_out, np.float64(self._r_out), cons, p.eps, p.alpha, out=self._u)
         if self.line is None:
             self.x += u_new  # τ = 0: applied in the step it is made
         else:

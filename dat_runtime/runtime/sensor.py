@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from dat_runtime.core import rng
 from dat_runtime.core.network import agent_sensor
 from dat_runtime.core.params import Params
 from dat_runtime.core.reference import ScheduleCache
@@ -20,20 +21,31 @@ __all__ = ["SimulatedSensor", "ExternalSensor"]
 
 
 class SimulatedSensor:
-    """z_i(m) = h_i r_i(m) + ϑ_i(m) of the simulated reference; knows the true r_i(m)."""
+    """z_i(m) = h_i r_i(m) + ϑ_i(m) of the simulated reference; knows the true r_i(m).
+
+    The reference model of :class:`~dat_runtime.core.reference.ReferenceModel` for one row, in
+    Python floats: the same draws and the same operations in the same order (so the same values,
+    bit for bit; a test holds them equal), without numpy's per-call cost on one-element arrays.
+    """
 
     def __init__(self, params: Params, agent_id: int, seed: int) -> None:
-        self._model = agent_sensor(params, agent_id, seed)
+        model = agent_sensor(params, agent_id, seed)
+        key, sd_v, sd_w = model.noise_parameters()
+        self._key, self._sd_v, self._sd_w = int(key[0]), float(sd_v[0]), float(sd_w[0])
+        self._h = float(params.h[agent_id])
+        self._r = float(model.r[0])
         self._v = ScheduleCache(params.inputs[agent_id])
-        self._noise: tuple | None = None
+        self._w = 0.0
 
     def read(self, m: int) -> tuple[float | None, float]:
-        """(z(m), r(m))."""
-        self._noise = self._model.noise(m)
-        return float(self._model.measure(m, self._noise)[0]), float(self._model.r[0])
+        """(z(m), r(m)): z(m) = h r(m) + ϑ(m)  (eq3-4)."""
+        n_v, n_w = rng.normal_pair_int(self._key, m)
+        self._w = n_w * self._sd_w
+        return self._h * self._r + n_v * self._sd_v, self._r
 
     def advance(self, m: int) -> None:
-        self._model.advance(m, self._v.value(m), self._noise)
+        """r(m+1) = r(m) + v(m) + w(m)  (eq3-4)."""
+        self._r = (self._r + self._v.value(m)) + self._w
 
 
 class ExternalSensor:
