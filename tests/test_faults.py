@@ -91,18 +91,24 @@ def _cli(*args: str, stdin: int | None = None) -> subprocess.Popen:
     )
 
 
-# Under the lockstep clock the same scenario passed 10 of 12 runs: twice, when agent 3 (the leaf
-# beyond agent 2) had already run alone to the end before agent 2 came back, the restarted agent
-# ended the run about 200 steps behind agent 1 without its messages (error 4.2 against the bound
-# 1.48).  That gap is not understood yet, so the lockstep variant is not in the suite.
-@pytest.mark.parametrize(("clock", "steps"), [("realtime", 2500)], ids=["realtime"])
+# hold_s: the launcher is stopped (SIGSTOP) that long right after the kill, so the restart comes
+# late.  Lockstep: agent 3, the leaf beyond agent 2, is then isolated; it used to run alone through
+# the rest of the run in about a second, the restarted agent found it finished, and agents 0-1-2
+# tracked the average of their own three references, not of the four (error 4.2 against the bound
+# 1.48; 2 of 12 runs without the hold, when the restart was slow).  It now waits for agent 2.
+@pytest.mark.parametrize(
+    ("clock", "steps", "hold_s"),
+    [("lockstep", 5000, 2.0), ("realtime", 2500, 0.0)],
+    ids=["lockstep", "realtime"],
+)
 def test_killed_agent_is_restarted_rejoins_and_converges(
-    tmp_path: Path, clock: str, steps: int
+    tmp_path: Path, clock: str, steps: int, hold_s: float
 ) -> None:
     """SIGKILL agent 2 of the paper example (path 0-1-2-3) once the run is under way: its
-    neighbours take it for gone and go on, the supervisor restarts it, it rejoins at the current
-    step (lockstep: its neighbours' newest step; realtime: the common clock's) with fresh state and
-    its error comes back under the bound of theor:conv."""
+    neighbours take it for gone and go on (lockstep: the isolated leaf, agent 3, waits for it up to
+    ``runtime.timeout_s``), the supervisor restarts it, it rejoins at the current step (lockstep:
+    its neighbours' earliest newest step; realtime: the common clock's) with fresh state and its
+    error comes back under the bound of theor:conv."""
     victim = 2
     out = tmp_path / "crash"
     run = _cli(
@@ -131,6 +137,12 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         pid = _agent_pid(run.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
+        if hold_s:
+            os.kill(run.pid, signal.SIGSTOP)
+            try:
+                time.sleep(hold_s)
+            finally:
+                os.kill(run.pid, signal.SIGCONT)
         out_lines = _Lines(run.stdout)
         run.wait(timeout=400)
         stdout = out_lines.until_closed(30)
@@ -144,9 +156,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     print("faults", json.dumps(a))
     assert (a["failures"], a["exit_statuses"], a["restarts"], a["finished"]) == (1, [-9], 1, True)
     assert faults["agent_failures"] == faults["agent_failures_survived"] == 1
-    # both neighbours (1 and 3) saw it go; at least one saw it come back (agent 3, a leaf with no
-    # other neighbour, may run on alone to the end before the restart)
-    assert a["neighbours_saw_gone"] >= 2 and a["neighbours_saw_back"] >= 1
+    # both neighbours (1 and 3) saw it go and come back (realtime: at least one; agent 3, a leaf
+    # with no other neighbour, may have run on alone to the end of the run before the restart)
+    assert a["neighbours_saw_gone"] >= 2
+    assert a["neighbours_saw_back"] >= (2 if clock == "lockstep" else 1)
     assert "survived" in stdout and "rejoined" in stdout
     start = a["rejoined_at"]
     assert 0 < start < steps - 300, start  # it really rejoined mid-run, with room to converge
@@ -157,8 +170,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     r = t.column("r").to_numpy().reshape(steps, 4)
     for i in (0, 1, 3):  # the agents that stayed up miss no step
         assert np.isfinite(x[:, i]).all(), i
-    # the restarted agent reports every step from the one it rejoined at
-    assert np.isfinite(x[start:, victim]).all() and np.isnan(x[start - 1, victim])
+    # the restarted agent reports every step from the one it rejoined at; its missing steps are
+    # those between its first process's last telemetry and the rejoin (lockstep: maybe none)
+    assert np.isfinite(x[start:, victim]).all()
+    assert np.isnan(x[:, victim]).any() and np.flatnonzero(np.isnan(x[:, victim]))[-1] < start
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
     params = paper()
@@ -170,7 +185,8 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         f"rejoined at {start}: error then {error[start]:.3f}, last 200 mean "
         f"{error[-200:].mean():.3f}, bound {bound:.3f}"
     )
-    assert error[start] > 5 * bound
+    # (the first process's telemetry may overlap the rejoin step by one: that record is kept)
+    assert error[start : start + 5].max() > 5 * bound
     assert error[-200:].mean() < bound
 
 

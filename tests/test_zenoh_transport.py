@@ -371,6 +371,72 @@ def test_a_restarted_neighbour_rejoins_and_both_get_back_in_step(agents) -> None
     assert (ca.gone, ca.back, ca.received, ca.lost) == (1, 1, 6, 18)
 
 
+def test_a_vanished_neighbour_is_waited_for_and_taken_back_when_it_is_restarted(agents) -> None:
+    """With ``vanished_wait`` (lockstep under a supervisor) agent 0 does not run on when agent 1
+    closes mid-run: it holds at its step, and the restarted agent 1 rejoins there, so neither
+    skips a step of the other (without it agent 0 would give agent 1 up at once)."""
+    graph, n, run = _path(2), 3, "vanish"
+    kw = dict(timeout=30.0, final_step=10)
+    ts, ports = agents(graph, run, n=n, only=[0], vanished_wait=30.0, **kw)
+    a = ts[0]
+
+    def agent1(**extra) -> ZenohTransport:
+        return ZenohTransport.open(
+            _agent_config(1, graph, ports), run=run, agent=1, neighbours=[0], n=n, **kw, **extra
+        )
+
+    with agent1() as b:
+        a.wait_ready(10)
+        b.wait_ready(10)
+        for m in range(3):
+            a.publish(m, _value(0, m, n))
+            b.publish(m, _value(1, m, n))
+            assert a.collect(m)[1] is not None and b.collect(m)[0] is not None
+    rejoined: dict = {}
+
+    def restarted() -> None:  # a new agent-1 process, a moment later
+        time.sleep(0.3)
+        with agent1(rejoin=True) as b:
+            b.wait_ready(10, any_neighbour=True)
+            start = min(b.newest_steps(5.0).values())
+            b.start_at(start)
+            got = {}
+            for m in range(start, 6):
+                b.publish(m, _value(1, m, n))
+                got[m] = b.collect(m)[0]
+            rejoined.update(start=start, got=got, counters=b.counters()[0])
+
+    thread = threading.Thread(target=restarted)
+    thread.start()
+    try:
+        got = {}
+        for m in range(3, 6):
+            a.publish(m, _value(0, m, n))
+            got[m] = a.collect(m)[1]
+    finally:
+        thread.join(30)
+    assert rejoined["start"] == 3
+    for m in range(3, 6):
+        assert got[m].tobytes() == _value(1, m, n).tobytes(), m
+        assert rejoined["got"][m].tobytes() == _value(0, m, n).tobytes(), m
+    ca = a.counters()[1]
+    assert (ca.back, ca.received, ca.lost) == (1, 6, 0) and ca.gone >= 1  # 2: the last close
+    assert rejoined["counters"].recovered == 1  # a's step-3 message, put before it was back
+
+
+def test_a_neighbour_that_finished_the_run_is_not_waited_for(agents) -> None:
+    a, b = _pair(agents, "finished", timeout=30.0, vanished_wait=30.0, final_step=1)
+    for m in range(2):
+        a.publish(m, _value(0, m, 3))
+        b.publish(m, _value(1, m, 3))
+        assert a.collect(m)[1] is not None and b.collect(m)[0] is not None
+    b.close()
+    a.publish(2, _value(0, 2, 3))  # a step past b's last: b is done, not coming back
+    t0 = time.monotonic()
+    assert a.collect(2) == {1: None}
+    assert time.monotonic() - t0 < 15  # not waited for (vanished_wait is 30 s)
+
+
 def test_wait_ready_names_the_missing_neighbours(agents) -> None:
     ts, _ = agents(_path(3), "lonely", only=[1])
     with pytest.raises(TransportError, match=r"\[0, 2\]"):

@@ -226,6 +226,10 @@ def launch(
     ``restart``, ``max_restarts``: the supervision policy (module docstring).
     """
     check_policy(restart, max_restarts)
+    if restart == "on-failure" and cfg.runtime.restart_wait_s is None:
+        # a lockstep agent holds while a neighbour that died is restarted (config.RuntimeConfig)
+        runtime = cfg.runtime.model_copy(update={"restart_wait_s": cfg.runtime.timeout_s})
+        cfg = cfg.model_copy(update={"runtime": runtime})
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")

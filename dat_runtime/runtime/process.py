@@ -289,6 +289,8 @@ def agent_main(
             telemetry_cache=cfg_mod.telemetry_cache_batches(cfg),
             hold_when_cut_off=_mode(net) == "client",
             rejoin=rejoin,
+            final_step=cfg.run.steps - 1,
+            vanished_wait=rt.restart_wait_s or 0.0,
         )
     except BaseException:
         session.close()  # an open session left behind can hang the exit (NOTES.md)

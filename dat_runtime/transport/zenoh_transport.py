@@ -32,6 +32,15 @@ steps are counted as ``late``; payloads that fail validation (including a step m
 ``window`` away) as ``invalid``.  ``collect(m, deadline=t)`` (realtime) waits at most until
 ``time.monotonic() >= t``; whatever is missing then is lost.
 
+A neighbour that vanished (lockstep, ``vanished_wait`` > 0): one whose token disappears before its
+message for the run's last step (``final_step``) was heard is still waited for until
+``vanished_wait`` seconds after it vanished, once per disappearance, as a supervisor may be
+restarting it.  Meanwhile this agent holds, and so do its neighbours, which wait for it: the whole
+network stays at the step of the failure, and the restarted agent rejoins a run that is still
+together.  Without this, the part of the network beyond the failed agent (with no other path to the
+rest) ran on alone through the rest of the run in moments, a restarted agent found it finished, and
+the two parts tracked the averages of their own references.
+
 Falling out of step and back in (lockstep).  Two neighbours wait for each other as above only while
 they are *in step*.  A neighbour falls out of step when its message for a step was lost while its
 token was gone, and when its token reappears after being gone (a restarted process starts out of
@@ -237,6 +246,8 @@ class ZenohTransport:
         rejoin: bool = False,
         ask_every: float = 0.2,
         hold_when_cut_off: bool = False,
+        final_step: int | None = None,
+        vanished_wait: float = 0.0,
     ) -> None:
         keys.validate_run(run)
         nb = tuple(sorted(set(neighbours)))
@@ -277,6 +288,11 @@ class ZenohTransport:
         self._from_answers: dict[int, deque[int]] = {j: deque(maxlen=64) for j in nb}
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
+        self._final_step = final_step  # the run's last step: a neighbour heard at it is done
+        self._finished: set[int] = set()  # neighbours whose final-step message was heard
+        self._lockstep = True  # the current collect has no deadline
+        self._vanished_wait = float(vanished_wait)
+        self._vanished_at: dict[int, float] = {}  # j -> when its token was last seen to vanish
         self._cut_off_at = -math.inf  # when this session was last seen without a router
         self._reconnect_grace = 1.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
@@ -476,6 +492,7 @@ class ZenohTransport:
         if self._closed:
             raise TransportError("collect on a closed transport")
         self._step = step
+        self._lockstep = deadline is None
         start = time.monotonic()
         first, top = self._poll
         pause = 0.0
@@ -532,10 +549,20 @@ class ZenohTransport:
         step (see :meth:`start_at`)."""
         end = time.monotonic() + timeout
         answered: dict[int, int] = {}
+        # the tokens there now, from a complete liveliness query: the subscriber's history may
+        # still be coming in, and a neighbour not yet seen alive would not be asked (a rejoining
+        # agent would then miss the one far behind, which waits for it, and start far ahead)
+        asked_at = time.monotonic()
+        present = self._tokens_present(min(1.0, timeout))
         while True:
             self._poll_liveliness()
             now = time.monotonic()
-            live = [j for j in self._neighbours if j in self._alive]
+            live = [
+                j
+                for j in self._neighbours
+                if j in self._alive
+                or (j in present and self._vanished_at.get(j, -math.inf) < asked_at)
+            ]
             missing = [j for j in live if j not in answered]
             if (live and not missing) or now >= end:
                 return {j: answered[j] for j in live if j in answered}
@@ -559,6 +586,24 @@ class ZenohTransport:
                         answered[j] = self._newest[j]
             if missing and not any(j in answered for j in missing):
                 time.sleep(0.01)
+
+    def _tokens_present(self, timeout: float) -> set[int]:
+        """The neighbours whose liveliness token a (complete) liveliness query finds."""
+        found: set[int] = set()
+        try:
+            replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    j = keys.agent_of(str(reply.ok.key_expr), self._run)
+                except CodecError:
+                    continue
+                if j in self._counters:
+                    found.add(j)
+        except zenoh.ZError:
+            pass  # the session is closing
+        return found
 
     def start_at(self, step: int) -> None:
         """The next ``collect`` is for ``step`` (a rejoining agent that does not start at 0):
@@ -631,6 +676,8 @@ class ZenohTransport:
             self._leave_step(j)
         if msg.step > self._newest.get(j, -1):
             self._newest[j] = msg.step
+        if self._final_step is not None and msg.step >= self._final_step:
+            self._finished.add(j)
         pending = self._pending[j]
         if abs(msg.step - self._step) > self._window:
             # too far from this step to keep: from an in-step neighbour it cannot be one of its
@@ -661,7 +708,7 @@ class ZenohTransport:
     def _waits_for(self, j: int, start: float, now: float) -> bool:
         """Whether collect still waits for j's current-step message (see "out of step")."""
         if j in self._in_step:
-            return self._reachable(j, now) and now < start + self.timeout
+            return self._expected(j, now) and now < start + self.timeout
         newest = self._newest.get(j)
         if newest is not None and newest >= self._step:
             # j is at or past this step: its message is not coming on its key.  If j is only just
@@ -675,7 +722,20 @@ class ZenohTransport:
             # query can find no route to j's queryable yet)
             answered = self._answered_at.get(j, -math.inf) >= start
             return not answered and now < start + 5 * self._ask_every
-        return self._reachable(j, now) and now < self._heard[j] + self.timeout
+        return self._expected(j, now) and now < self._heard[j] + self.timeout
+
+    def _expected(self, j: int, now: float) -> bool:
+        """Whether j's message may still come: j is reachable, or (lockstep) j vanished less than
+        ``vanished_wait`` ago without having finished the run (see "A neighbour that vanished")."""
+        if self._reachable(j, now):
+            return True
+        gone = self._gone_since.get(j)
+        return (
+            self._lockstep
+            and gone is not None
+            and j not in self._finished
+            and now < gone + self._vanished_wait
+        )
 
     def _reachable(self, j: int, now: float) -> bool:
         """Whether j's message can still come: j is alive, or vanished less than the grace ago
@@ -745,6 +805,7 @@ class ZenohTransport:
                     changed = True
                     if j in self._seen:  # back after being gone: out of step until it shows
                         self._counters[j].back += 1
+                        self._finished.discard(j)
                         self._in_step.discard(j)
                         self._newest.pop(j, None)
                         self._heard[j] = time.monotonic()
@@ -753,6 +814,7 @@ class ZenohTransport:
                 self._seen.add(j)
                 self._gone_since.pop(j, None)
             else:
+                self._vanished_at[j] = time.monotonic()
                 if j in self._alive:
                     changed = True
                     self._gone_since[j] = time.monotonic()
