@@ -171,9 +171,13 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     for i in (0, 1, 3):  # the agents that stayed up miss no step
         assert np.isfinite(x[:, i]).all(), i
     # the restarted agent reports every step from the one it rejoined at; its missing steps are
-    # those between its first process's last telemetry and the rejoin (lockstep: maybe none)
+    # those between its first process's last telemetry and the rejoin (lockstep: often none, the
+    # run held at the failure)
     assert np.isfinite(x[start:, victim]).all()
-    assert np.isnan(x[:, victim]).any() and np.flatnonzero(np.isnan(x[:, victim]))[-1] < start
+    gap = np.flatnonzero(np.isnan(x[:, victim]))
+    assert gap.size == 0 or gap[-1] < start
+    if clock == "realtime":  # the clock went on while it restarted
+        assert gap.size > 0
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
     params = paper()
