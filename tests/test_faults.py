@@ -161,6 +161,9 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     assert a["neighbours_saw_gone"] >= 2
     assert a["neighbours_saw_back"] >= (2 if clock == "lockstep" else 1)
     assert "survived" in stdout and "rejoined" in stdout
+    # the monitor's ack covered the restarted agent's own steps (after its predecessor's gap): it
+    # did not wait out runtime.monitor_outage_s for a receipt from step 0 on
+    assert "(runtime.monitor_outage_s); exiting" not in err.text()
     start = a["rejoined_at"]
     assert 0 < start < steps - 300, start  # it really rejoined mid-run, with room to converge
 

@@ -483,10 +483,22 @@ def test_telemetry_and_measurements(agents) -> None:
         )
         assert msg.values[0] == 1.0 and np.isnan(msg.values[1])
         assert t.acknowledged() == 0
-        t.session.put(
-            keys.ack("telemetry", 0), codec.encode(codec.Kind.ACK, t.run_id, 0, 4, t.n, [])
-        )
+
+        def ack(begin: int, end: int) -> None:  # the monitor holds steps begin … end − 1
+            t.session.put(
+                keys.ack("telemetry", 0),
+                codec.encode(codec.Kind.ACK, t.run_id, 0, end, t.n, [begin]),
+            )
+
+        ack(0, 4)
         assert t.wait_acknowledged(4, 10) == 4
+        # a restarted agent (first step 30): its predecessor's steps and a gap do not count
+        ack(0, 20)
+        assert t.wait_acknowledged(4, 0.2, first=30) == 0
+        ack(30, 34)
+        assert t.wait_acknowledged(4, 10, first=30) == 4 and t.acknowledged() == 0
+        ack(0, 34)  # the gap filled (no gap at all: the run held at the failure)
+        assert t.wait_acknowledged(4, 10, first=30) == 4 and t.acknowledged() == 34
     finally:
         token.undeclare()
         sub.undeclare()

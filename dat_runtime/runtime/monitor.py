@@ -46,7 +46,6 @@ class TraceAssembler:
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
-        self._held = np.zeros(params.n_agents, dtype=np.int64)
         self.theory = theory.analyse(params)
         self._ratio_n = self.theory.ratio**params.stages
 
@@ -91,15 +90,21 @@ class TraceAssembler:
             self.link_counters[(agent, j)] = np.maximum(self.link_counters[(agent, j)], row)
         return len(idx)
 
-    def held(self) -> NDArray[np.int64]:
-        """Per agent, how many of its steps are held from step 0 on without a gap."""
-        h = self._held
-        for i in range(self.params.n_agents):
-            k = int(h[i])
-            while k < len(self.have) and self.have[k, i]:
-                k += 1
-            h[i] = k
-        return h.copy()
+    def held(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Per agent, the newest run of consecutive steps held: (begin, end), steps begin …
+        end − 1 (0, 0: none).  begin is 0 when it is held from step 0 on; a restarted agent's
+        run starts after the gap its first process left (or earlier, when there is none)."""
+        n_agents = self.params.n_agents
+        begin, end = np.zeros(n_agents, dtype=np.int64), np.zeros(n_agents, dtype=np.int64)
+        for i in range(n_agents):
+            have = self.have[:, i]
+            idx = np.flatnonzero(have)
+            if not idx.size:
+                continue
+            end[i] = idx[-1] + 1
+            holes = np.flatnonzero(~have[: end[i]])
+            begin[i] = holes[-1] + 1 if holes.size else 0
+        return begin, end
 
     def complete_upto(self) -> int:
         """The newest step k such that every step ≤ k has telemetry from every agent."""

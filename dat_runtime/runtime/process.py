@@ -351,13 +351,15 @@ def agent_main(
             # stay (and keep serving the telemetry cache) until the monitor holds every step:
             # a monitor that is down or restarting recovers them from the cache
             first = min(1.0, rt.monitor_outage_s)
-            held = transport.wait_acknowledged(result.steps_done, first)
+            held = transport.wait_acknowledged(result.steps_done, first, result.start)
             if held < result.steps_done:
                 _say(
                     f"agent {agent_id}: {result.steps_done} steps done, the monitor holds {held}; "
                     f"waiting for it (runtime.monitor_outage_s = {rt.monitor_outage_s:g} s)"
                 )
-                held = transport.wait_acknowledged(result.steps_done, rt.monitor_outage_s - first)
+                held = transport.wait_acknowledged(
+                    result.steps_done, rt.monitor_outage_s - first, result.start
+                )
             if held < result.steps_done:
                 _say(
                     f"agent {agent_id}: the monitor holds {held} of {result.steps_done} steps "
@@ -632,27 +634,32 @@ class _Tally:
 
 
 class _Acks:
-    """The monitor's receipts: per agent, how many of its steps are in the journal (from step 0
-    on without a gap), sent when that grows and every second anyway (a receipt sent just as an
-    agent subscribes can be lost)."""
+    """The monitor's receipts: per agent, the newest run of its consecutive steps in the journal
+    (begin, end; begin 0 when held from step 0 on, later for a restarted agent whose predecessor
+    left a gap), sent when it changes and every second anyway (a receipt sent just as an agent
+    subscribes can be lost)."""
 
     def __init__(
         self, session: zenoh.Session, journal: Journal, asm: TraceAssembler, run: str, run_id: int
     ) -> None:
         self._session, self._journal, self._asm = session, journal, asm
         self._run, self._run_id = run, run_id
-        self._sent = np.zeros(asm.params.n_agents, dtype=np.int64)
+        self._sent = np.zeros((asm.params.n_agents, 2), dtype=np.int64)
         self._last, self._last_all = 0.0, 0.0
 
     def send(self, now: float, *, force: bool = False) -> None:
         if not force and now - self._last < 0.05:
             return
         self._last = now
-        held = self._asm.held()
+        begin, held = self._asm.held()
         every = force or now - self._last_all > 1.0
         if every:
             self._last_all = now
-        todo = [i for i in range(len(held)) if held[i] > 0 and (every or held[i] > self._sent[i])]
+        todo = [
+            i
+            for i in range(len(held))
+            if held[i] > 0 and (every or (begin[i], held[i]) != tuple(self._sent[i]))
+        ]
         if not todo:
             return
         self._journal.sync()  # a receipt only for what is on disk
@@ -660,10 +667,10 @@ class _Acks:
         for i in todo:
             self._session.put(
                 keys.ack(self._run, i),
-                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, []),
+                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, [begin[i]]),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-            self._sent[i] = held[i]
+            self._sent[i] = (begin[i], held[i])
 
 
 def _undeclare_all(*objs: Any) -> None:

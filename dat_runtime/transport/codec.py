@@ -164,8 +164,8 @@ def decode(
         raise CodecError(f"prediction with {count} values for n = {got_n} stages")
     if kind == Kind.MEASUREMENT and count != 1:
         raise CodecError(f"measurement with {count} values, expected 1")
-    if kind == Kind.ACK and count != 0:
-        raise CodecError(f"ack with {count} values, expected 0")
+    if kind == Kind.ACK and count != 1:
+        raise CodecError(f"ack with {count} values, expected 1")
     if not step - window <= got_step <= step + window:
         raise CodecError(f"step {got_step} outside the window [{step - window}, {step + window}]")
     values = np.frombuffer(payload, dtype=_F8, count=count, offset=HEADER_SIZE)

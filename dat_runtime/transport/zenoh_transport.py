@@ -301,7 +301,7 @@ class ZenohTransport:
         self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
-        self._acked = 0  # steps the monitor said it holds
+        self._acked = (0, 0)  # the monitor holds steps [begin, end) of this agent
         fifo = zenoh.handlers.FifoChannel
         block = zenoh.CongestionControl.BLOCK
         try:
@@ -443,8 +443,10 @@ class ZenohTransport:
                 return
             time.sleep(0.01)
 
-    def acknowledged(self) -> int:
-        """How many of this agent's steps the monitor last said it holds (from step 0 on)."""
+    def acknowledged(self, first: int = 0) -> int:
+        """How many of this agent's steps from step ``first`` on, without a gap, the monitor last
+        said it holds (its ack names the newest run of consecutive steps it holds; ``first`` > 0:
+        a restarted agent's own steps, after the gap its predecessor left)."""
         while (sample := self._ack_sub.try_recv()) is not None:
             try:
                 msg = codec.decode(
@@ -458,17 +460,18 @@ class ZenohTransport:
                 )
             except CodecError:
                 continue
-            self._acked = max(self._acked, msg.step)
-        return self._acked
+            self._acked = (int(msg.values[0]), msg.step)  # one key, one sender: in order
+        begin, end = self._acked
+        return max(0, end - first) if begin <= first else 0
 
-    def wait_acknowledged(self, steps: int, timeout: float) -> int:
-        """Wait until the monitor holds ``steps`` steps of this agent, at most ``timeout`` s;
-        returns how many it holds (the agent's telemetry cache serves a restarted monitor
-        meanwhile)."""
+    def wait_acknowledged(self, steps: int, timeout: float, first: int = 0) -> int:
+        """Wait until the monitor holds this agent's ``steps`` steps from step ``first`` on, at
+        most ``timeout`` s; returns how many of them it holds (the agent's telemetry cache serves
+        a restarted monitor meanwhile)."""
         end = time.monotonic() + timeout
-        while self.acknowledged() < steps and time.monotonic() < end:
+        while self.acknowledged(first) < steps and time.monotonic() < end:
             time.sleep(0.01)
-        return self._acked
+        return min(self.acknowledged(first), steps)
 
     # -- per step --------------------------------------------------------------------------------
 
