@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import os
 import signal
 import stat
 import subprocess
@@ -359,3 +360,76 @@ def test_agent_and_monitor_take_the_zenoh_mode_of_their_config_file(tmp_path: Pa
     assert mode(layout.agent_config(0), "peer") == "peer"  # the flag wins
     assert mode(None, None) == "peer"
     assert mode(_write(tmp_path / "empty.json5", {}), None) == "peer"
+
+
+def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
+    secured: tuple[security.Layout, str], tmp_path: Path
+) -> None:
+    """Recovery under the router's access-control policy: in a secured lockstep run the monitor is
+    SIGKILLed mid-run and restarted by the launcher (it recovers what it missed from the agents'
+    telemetry caches: @adv queries, heartbeats; it acks under its token), then agent 2 is
+    SIGKILLed and restarted (its neighbours hold for it; it learns the step from their `latest`
+    queryables).  Every step of every agent that stayed up is in the results, the restarted
+    agent's from its rejoin on, and its error comes back under the bound."""
+    from dat_runtime.core import theory
+    from dat_runtime.runtime import journal as jr
+
+    from .test_faults import _agent_pid, _Lines
+    from .test_recovery import _monitor_pid
+
+    layout, _ = secured
+    steps, seed, victim, out = 4000, 11, 2, tmp_path / "recover"
+    args = ["run", "--security-dir", str(layout.root), "--steps", str(steps), "--seed", str(seed)]
+    args += ["--restart", "on-failure", "--set", "runtime.run='recover'", "--out", str(out)]
+    proc = start(*args)
+    try:
+        err = _Lines(proc.stderr)
+        journal = out / jr.NAME
+        end = time.monotonic() + 120
+        while not (journal.exists() and journal.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() < end, err.text()
+            time.sleep(0.02)
+        pid = _monitor_pid(out)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        assert err.wait_for(lambda x: "restarting it" in x, 60), err.text()
+        pid = _agent_pid(proc.pid, victim)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        stdout = _Lines(proc.stdout)
+        proc.wait(timeout=240)
+        stdout.until_closed(30)
+        err.until_closed(30)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0, err.text()
+    # every agent got the restarted monitor's receipt (acks pass the policy): none waited it out
+    assert "(runtime.monitor_outage_s); exiting" not in err.text()
+    summary = json.loads((out / "summary.json").read_text())
+    rec, faults = summary["recovery"], summary["faults"]
+    a = faults["per_agent"][victim]
+    print("recovery", rec, "agent 2", a)
+    assert rec["monitor_starts"] == 2 and rec["records_from_journal"] > 0
+    assert rec["records_recovered"] > 0  # from the caches, through the router's policy
+    assert (a["failures"], a["restarts"], a["finished"]) == (1, 1, True)
+    assert a["neighbours_saw_gone"] == 2 and a["neighbours_saw_back"] == 2
+    start_step = a["rejoined_at"]
+    assert 0 < start_step < steps - 1000
+    t = pq.read_table(out / "trace.parquet")
+    x = t.column("x").to_numpy().reshape(steps, 4)
+    r = t.column("r").to_numpy().reshape(steps, 4)
+    for i in (0, 1, 3):
+        assert np.isfinite(x[:, i]).all(), i
+    assert np.isfinite(x[start_step:, victim]).all()
+    missing = steps - int(np.isfinite(x[:, victim]).sum())
+    assert summary["network"]["missing_telemetry"] == missing
+    params = paper()
+    bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
+    error = np.abs(x[-200:, victim] - r[-200:].mean(axis=1))
+    assert error.mean() < bound, (error.mean(), bound)
