@@ -173,6 +173,11 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     r = t.column("r").to_numpy().reshape(steps, 4)
     for i in (0, 1, 3):  # the agents that stayed up miss no step
         assert np.isfinite(x[:, i]).all(), i
+    # every step each neighbour's message was received or lost: the counters of both of agent 2's
+    # processes add up (the restarted one's start at zero)
+    net, recorded = summary["network"]["per_agent"], np.isfinite(x).sum(axis=0)
+    for i, degree in enumerate((1, 2, 2, 1)):
+        assert net["received"][i] + net["lost"][i] == degree * recorded[i], (i, net)
     # the restarted agent reports every step from the one it rejoined at; its missing steps are
     # those between its first process's last telemetry and the rejoin (lockstep: often none, the
     # run held at the failure)

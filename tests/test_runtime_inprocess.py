@@ -102,3 +102,34 @@ def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
     assert (asm.rejected, asm.duplicates) == (3, 2)
     assert asm.stages[4, 0, 0] == 4.0 and asm.stages[7, 0, 0] == 4.0
     assert asm.complete_upto() == -1 and asm.missing() == 20 * 4 - 8
+
+
+def _counted_batch(step: int, received: int, lost: int, k: int = 10) -> np.ndarray:
+    """Agent 0's telemetry batch of k steps from ``step`` (1 neighbour), with the cumulative
+    counters of the process that sent it."""
+    from dat_runtime.transport.base import LinkCounters
+
+    rec = [telemetry.record(np.zeros(3), 1.0, 2.0) for _ in range(k)]
+    counters = LinkCounters(received=received, lost=lost, injected_drops=received // 2)
+    return telemetry.pack(rec, counters, [(received - received // 2, received // 2, lost)])
+
+
+@pytest.mark.parametrize("order", ["in step order", "shuffled"])
+def test_counters_add_up_over_an_agents_processes(order: str) -> None:
+    """A restarted agent's counters start again at zero: the monitor's totals are the sum of each
+    process's newest counters, whatever order the batches come in (a monitor that recovers
+    batches from the caches gets them out of order)."""
+    params = paper("algorithm.stages=3")
+    asm = TraceAssembler(params, 100)
+    first = [(0, 10, 0), (10, 20, 0), (20, 28, 2)]  # process 1: steps 0..29, then killed
+    second = [(40, 10, 0), (50, 20, 0), (60, 25, 5)]  # process 2 rejoined at step 40
+    batches = first + second
+    if order == "shuffled":
+        batches = [batches[i] for i in (4, 0, 5, 2, 1, 3)]
+    for step, received, lost in batches:
+        assert asm.add(0, step, _counted_batch(step, received, lost)) == 10
+    asm.add(0, 60, _counted_batch(60, 25, 5))  # a copy (journal replay and cache): once
+    got = dict(zip(telemetry.COUNTERS, asm.counters[0].tolist(), strict=True))
+    assert (got["received"], got["lost"], got["injected_drops"]) == (28 + 25, 2 + 5, 14 + 12)
+    delivered, dropped, lost = asm.link_counters[(0, 1)].tolist()
+    assert (delivered, dropped, lost) == (14 + 13, 14 + 12, 7)

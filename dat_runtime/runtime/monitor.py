@@ -30,19 +30,49 @@ class Live:
     delta: float  # (α/β)^n ‖r̃(k)‖
 
 
+_RECEIVED, _LOST = telemetry.COUNTERS.index("received"), telemetry.COUNTERS.index("lost")
+
+
+class _Totals:
+    """One agent's counters summed over its processes, from batches taken in step order."""
+
+    def __init__(self, degree: int) -> None:
+        self.base = np.zeros(len(telemetry.COUNTERS), dtype=np.int64)  # processes before
+        self.base_links = np.zeros((degree, len(telemetry.LINK_COUNTERS)), dtype=np.int64)
+        self.cur = np.zeros_like(self.base)  # the newest process's newest counters
+        self.cur_links = np.zeros_like(self.base_links)
+        self.last_step = -1
+        self.stale = False
+
+    def take(self, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
+        if counts[_RECEIVED] + counts[_LOST] < self.cur[_RECEIVED] + self.cur[_LOST]:
+            self.base += self.cur  # counters went down: a new process
+            self.base_links += self.cur_links
+            self.cur, self.cur_links = counts.copy(), links.copy()
+        else:
+            self.cur = np.maximum(self.cur, counts)
+            self.cur_links = np.maximum(self.cur_links, links)
+        self.last_step = step
+
+    def counts(self) -> NDArray[np.int64]:
+        return self.base + self.cur
+
+    def links(self) -> NDArray[np.int64]:
+        return self.base_links + self.cur_links
+
+
 class TraceAssembler:
     def __init__(self, params: Params, steps: int) -> None:
         self.params = params
         self.steps = steps
         # storage grows with the run (doubling), so a long run costs only what it has recorded
         self._alloc(min(steps, 1024))
-        self.counters = np.zeros((params.n_agents, len(telemetry.COUNTERS)), dtype=np.int64)
-        # per directed link j → i: (delivered, injected_drops, lost), as agent i last reported
-        self.link_counters = {
-            (i, j): np.zeros(len(telemetry.LINK_COUNTERS), dtype=np.int64)
-            for i in range(params.n_agents)
-            for j, _ in params.neighbours(i)
-        }
+        # every batch's counters (agent -> first step -> (counters, links)), and their totals
+        # over the agent's processes: see :meth:`_count`
+        self._batch_counts: list[dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]]] = [
+            {} for _ in range(params.n_agents)
+        ]
+        self._totals = [_Totals(len(params.neighbours(i))) for i in range(params.n_agents)]
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
@@ -83,12 +113,57 @@ class TraceAssembler:
         self.r[idx, agent] = batch.r[fresh]
         self.r_hat[idx, agent] = batch.r_hat[fresh]
         self.have[idx, agent] = True
-        self.counters[agent] = np.maximum(
-            self.counters[agent], [batch.counters[c] for c in telemetry.COUNTERS]
-        )
-        for (j, _), row in zip(self.params.neighbours(agent), batch.links, strict=True):
-            self.link_counters[(agent, j)] = np.maximum(self.link_counters[(agent, j)], row)
+        counts = np.array([batch.counters[c] for c in telemetry.COUNTERS], dtype=np.int64)
+        self._count(agent, step, counts, np.asarray(batch.links, dtype=np.int64))
         return len(idx)
+
+    def _count(
+        self, agent: int, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]
+    ) -> None:
+        """Take a batch's counters into the agent's totals.
+
+        An agent's counters are cumulative within one process and start again at zero in a
+        restarted one, so the totals are the sum, over the agent's processes, of each one's
+        newest counters.  In step order, a new process shows as counters going down (received +
+        lost, one per neighbour and step, only grows within a process; a first process that sent
+        a single batch is not told apart, and only that batch is missed).  Batches arriving in
+        step order are counted at once; one arriving out of order (recovered from a cache) has
+        the totals recomputed from every batch when they are next read.
+        """
+        seen = self._batch_counts[agent]
+        if step in seen:
+            return  # a copy (journal replay, cache recovery): the first one counts
+        seen[step] = (counts, links)
+        tot = self._totals[agent]
+        if tot.stale or step < tot.last_step:
+            tot.stale = True
+        else:
+            tot.take(step, counts, links)
+
+    def _totals_of(self, agent: int) -> _Totals:
+        tot = self._totals[agent]
+        if tot.stale:
+            tot = _Totals(len(self.params.neighbours(agent)))
+            for step, (counts, links) in sorted(self._batch_counts[agent].items()):
+                tot.take(step, counts, links)
+            self._totals[agent] = tot
+        return tot
+
+    @property
+    def counters(self) -> NDArray[np.int64]:
+        """Per agent, its counters (:data:`telemetry.COUNTERS`) summed over its processes."""
+        return np.array([self._totals_of(i).counts() for i in range(self.params.n_agents)])
+
+    @property
+    def link_counters(self) -> dict[tuple[int, int], NDArray[np.int64]]:
+        """Per directed link j → i: (delivered, injected_drops, lost) as agent i reported them,
+        summed over its processes."""
+        out = {}
+        for i in range(self.params.n_agents):
+            links = self._totals_of(i).links()
+            for (j, _), row in zip(self.params.neighbours(i), links, strict=True):
+                out[(i, j)] = row
+        return out
 
     def held(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Per agent, the newest run of consecutive steps held: (begin, end), steps begin …
@@ -188,7 +263,8 @@ class TraceAssembler:
         steps done, both directions."""
         reported = self.have.sum(axis=0)  # steps each agent (as a receiver) has reported
         out = np.empty(len(self.params.edges))
+        link_counters = self.link_counters
         for e, (i, j) in enumerate(self.params.edges.tolist()):
-            used = self.link_counters[(i, j)][0] + self.link_counters[(j, i)][0]
+            used = link_counters[(i, j)][0] + link_counters[(j, i)][0]
             out[e] = used / max(int(reported[i] + reported[j]), 1)
         return out
