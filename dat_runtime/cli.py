@@ -507,7 +507,8 @@ def monitor(
     )
     if not complete:
         err_console.print(
-            f"monitor: incomplete run, {asm.missing()} (step, agent) records missing",
+            f"monitor: incomplete run, {asm.missing()} (step, agent) records missing "
+            f"({asm.missing_ranges()})",
             markup=False,
             highlight=False,
         )

@@ -112,7 +112,8 @@ def _check_against_the_simulator(out: Path, steps: int, seed: int) -> dict:
 @pytest.mark.xfail(
     strict=False,
     reason="quarantined: incomplete results once in a clean CI run after the fault-tolerance "
-    "merge (passed 9 of 9 times by hand since); the cause is not found yet",
+    "merge (passed 9 of 9 times by hand since, and 5 of 5 beside two busy loops); the cause is "
+    "not found yet: a failure now prints the run's stderr, with the missing steps per agent",
 )
 def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     """``dat-runtime run``: SIGKILL the monitor once it has journaled part of the run; the
@@ -142,6 +143,7 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode == 0, stderr
     assert "the monitor exited with status -9; restarting it" in stderr
+    assert json.loads((out / "summary.json").read_text())["complete"] is True, stderr
     summary = _check_against_the_simulator(out, steps, seed)
     rec = summary["recovery"]
     print(f"run, monitor killed mid-run: {rec}")  # the figures, for -s

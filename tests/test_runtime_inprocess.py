@@ -133,3 +133,5 @@ def test_counters_add_up_over_an_agents_processes(order: str) -> None:
     assert (got["received"], got["lost"], got["injected_drops"]) == (28 + 25, 2 + 5, 14 + 12)
     delivered, dropped, lost = asm.link_counters[(0, 1)].tolist()
     assert (delivered, dropped, lost) == (14 + 13, 14 + 12, 7)
+    # what an incomplete run's closing message names: agent 0's gap, the others' whole run
+    assert asm.missing_ranges(most=2).startswith("agent 0: 30-39, 70-99; agent 1: 0-99;")

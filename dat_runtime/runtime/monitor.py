@@ -208,6 +208,24 @@ class TraceAssembler:
         """(step, agent) records of the whole run not received (yet)."""
         return self.steps * self.params.n_agents - int(self.have.sum())
 
+    def missing_ranges(self, most: int = 3) -> str:
+        """Which steps are missing, per agent ("agent 2: 250-259, 300-309"; at most ``most``
+        ranges each), for the closing message of an incomplete run."""
+        parts = []
+        for i in range(self.params.n_agents):
+            have = np.zeros(self.steps, dtype=bool)
+            have[: len(self.have)] = self.have[:, i]
+            gone = np.flatnonzero(~have)
+            if not gone.size:
+                continue
+            cuts = np.flatnonzero(np.diff(gone) > 1)
+            firsts = np.concatenate([[gone[0]], gone[cuts + 1]])
+            lasts = np.concatenate([gone[cuts], [gone[-1]]])
+            shown = [f"{a}-{b}" if b > a else f"{a}" for a, b in zip(firsts, lasts, strict=True)]
+            more = f" and {len(shown) - most} more" if len(shown) > most else ""
+            parts.append(f"agent {i}: {', '.join(shown[:most])}{more}")
+        return "; ".join(parts)
+
     def write(
         self, out: Path, *, config: dict[str, Any], source: dict[str, Any], all_stages: bool = False
     ) -> results.Final:

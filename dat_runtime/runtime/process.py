@@ -504,6 +504,13 @@ def monitor_main(
             while len(alive) < params.n_agents and time.monotonic() < until:
                 time.sleep(0.01)
                 poll_alive()
+            if len(alive) < params.n_agents:
+                # the history query reaches only these: an absent agent that still publishes is
+                # taken from its first live sample on (zenoh-ext starts a new source there)
+                _say(
+                    f"monitor: {len(alive)} of {params.n_agents} agents present when subscribing "
+                    f"(agents {sorted(alive)})"
+                )
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             keys.all_telemetry(rt.run),
