@@ -16,11 +16,11 @@ The layout is documented for other implementations in ``docs/wire-format.md``; i
     40     8*count f64   values, little-endian IEEE 754
 
 A prediction carries ``count == n`` values x̂_i^p(m+τ|m), p = 1..n; a measurement carries one value
-z_i(m); an ack carries no values (its step is the number of the agent's steps the monitor
-holds, from step 0 on without a gap); a telemetry payload carries ``count`` values whose meaning
-the runtime's telemetry schema defines (NaN allowed there, meaning "unknown").  :func:`decode`
-validates every field and raises :class:`CodecError` on the first problem; it never returns a
-partially valid message.
+z_i(m); an ack carries one value, b: the monitor holds the agent's steps b … step − 1, the newest
+run of consecutive steps it holds (b = 0: from step 0 on); a telemetry payload carries ``count``
+values whose meaning the runtime's telemetry schema defines (NaN allowed there, meaning
+"unknown").  :func:`decode` validates every field and raises :class:`CodecError` on the first
+problem; it never returns a partially valid message.
 """
 
 from __future__ import annotations

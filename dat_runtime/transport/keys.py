@@ -5,7 +5,7 @@ Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal i
     dat/<run>/agent/<i>/predicted     agent i's predictions x̂_i^p(m+τ|m), p = 1..n, one per step
     dat/<run>/agent/<i>/telemetry     agent i's telemetry for the monitor, one per batch of steps
     dat/<run>/agent/<i>/measurement   z_i(m), published by an external sensor for agent i
-    dat/<run>/agent/<i>/ack           the monitor's receipt: how many of agent i's steps it holds
+    dat/<run>/agent/<i>/ack           the monitor's receipt: the newest run of i's steps it holds
     dat/<run>/agent/<i>/latest        queryable: agent i's newest prediction payload (the same
                                       bytes it last put on ``predicted``), for a neighbour that
                                       rejoins or has to resynchronise
