@@ -21,8 +21,10 @@ nothing is left running.
 Supervision (``restart``, like dora's ``restart_policy``): with ``"on-failure"`` an agent process
 that ends with a non-zero status (killed, crashed) while other agents still run is started again,
 at most ``max_restarts`` times per agent, with ``--rejoin``: it joins at the current step with
-fresh state.  Its neighbours meanwhile take it for gone (liveliness) and go on.  With ``"never"`` a
-failed agent stays down, the run goes on without it, and ``run`` reports the failure at the end.
+fresh state.  Its neighbours meanwhile take it for gone (liveliness); under the lockstep clock they
+hold for it up to ``runtime.restart_wait_s`` (``timeout_s`` unless set), so the run stays
+together, realtime ones go on.  With ``"never"`` a failed agent stays down, the run goes on
+without it, and ``run`` reports the failure at the end.
 The launcher adds a ``faults`` section to ``summary.json``: per agent the exit statuses of the
 processes that failed, the restarts, the step the last one rejoined at, whether it finished, and
 how its neighbours' transports saw it (``gone``, ``back``, ``recovered`` and ``lost`` summed over
