@@ -30,23 +30,52 @@ class Live:
     delta: float  # (α/β)^n ‖r̃(k)‖
 
 
+_RECEIVED, _LOST = telemetry.COUNTERS.index("received"), telemetry.COUNTERS.index("lost")
+
+
+class _Totals:
+    """One agent's counters summed over its processes, from batches taken in step order."""
+
+    def __init__(self, degree: int) -> None:
+        self.base = np.zeros(len(telemetry.COUNTERS), dtype=np.int64)  # processes before
+        self.base_links = np.zeros((degree, len(telemetry.LINK_COUNTERS)), dtype=np.int64)
+        self.cur = np.zeros_like(self.base)  # the newest process's newest counters
+        self.cur_links = np.zeros_like(self.base_links)
+        self.last_step = -1
+        self.stale = False
+
+    def take(self, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
+        if counts[_RECEIVED] + counts[_LOST] < self.cur[_RECEIVED] + self.cur[_LOST]:
+            self.base += self.cur  # counters went down: a new process
+            self.base_links += self.cur_links
+            self.cur, self.cur_links = counts.copy(), links.copy()
+        else:
+            self.cur = np.maximum(self.cur, counts)
+            self.cur_links = np.maximum(self.cur_links, links)
+        self.last_step = step
+
+    def counts(self) -> NDArray[np.int64]:
+        return self.base + self.cur
+
+    def links(self) -> NDArray[np.int64]:
+        return self.base_links + self.cur_links
+
+
 class TraceAssembler:
     def __init__(self, params: Params, steps: int) -> None:
         self.params = params
         self.steps = steps
         # storage grows with the run (doubling), so a long run costs only what it has recorded
         self._alloc(min(steps, 1024))
-        self.counters = np.zeros((params.n_agents, len(telemetry.COUNTERS)), dtype=np.int64)
-        # per directed link j → i: (delivered, injected_drops, lost), as agent i last reported
-        self.link_counters = {
-            (i, j): np.zeros(len(telemetry.LINK_COUNTERS), dtype=np.int64)
-            for i in range(params.n_agents)
-            for j, _ in params.neighbours(i)
-        }
+        # every batch's counters (agent -> first step -> (counters, links)), and their totals
+        # over the agent's processes: see :meth:`_count`
+        self._batch_counts: list[dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]]] = [
+            {} for _ in range(params.n_agents)
+        ]
+        self._totals = [_Totals(len(params.neighbours(i))) for i in range(params.n_agents)]
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
-        self._held = np.zeros(params.n_agents, dtype=np.int64)
         self.theory = theory.analyse(params)
         self._ratio_n = self.theory.ratio**params.stages
 
@@ -84,22 +113,73 @@ class TraceAssembler:
         self.r[idx, agent] = batch.r[fresh]
         self.r_hat[idx, agent] = batch.r_hat[fresh]
         self.have[idx, agent] = True
-        self.counters[agent] = np.maximum(
-            self.counters[agent], [batch.counters[c] for c in telemetry.COUNTERS]
-        )
-        for (j, _), row in zip(self.params.neighbours(agent), batch.links, strict=True):
-            self.link_counters[(agent, j)] = np.maximum(self.link_counters[(agent, j)], row)
+        counts = np.array([batch.counters[c] for c in telemetry.COUNTERS], dtype=np.int64)
+        self._count(agent, step, counts, np.asarray(batch.links, dtype=np.int64))
         return len(idx)
 
-    def held(self) -> NDArray[np.int64]:
-        """Per agent, how many of its steps are held from step 0 on without a gap."""
-        h = self._held
+    def _count(
+        self, agent: int, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]
+    ) -> None:
+        """Take a batch's counters into the agent's totals.
+
+        An agent's counters are cumulative within one process and start again at zero in a
+        restarted one, so the totals are the sum, over the agent's processes, of each one's
+        newest counters.  In step order, a new process shows as counters going down (received +
+        lost, one per neighbour and step, only grows within a process; a first process that sent
+        a single batch is not told apart, and only that batch is missed).  Batches arriving in
+        step order are counted at once; one arriving out of order (recovered from a cache) has
+        the totals recomputed from every batch when they are next read.
+        """
+        seen = self._batch_counts[agent]
+        if step in seen:
+            return  # a copy (journal replay, cache recovery): the first one counts
+        seen[step] = (counts, links)
+        tot = self._totals[agent]
+        if tot.stale or step < tot.last_step:
+            tot.stale = True
+        else:
+            tot.take(step, counts, links)
+
+    def _totals_of(self, agent: int) -> _Totals:
+        tot = self._totals[agent]
+        if tot.stale:
+            tot = _Totals(len(self.params.neighbours(agent)))
+            for step, (counts, links) in sorted(self._batch_counts[agent].items()):
+                tot.take(step, counts, links)
+            self._totals[agent] = tot
+        return tot
+
+    @property
+    def counters(self) -> NDArray[np.int64]:
+        """Per agent, its counters (:data:`telemetry.COUNTERS`) summed over its processes."""
+        return np.array([self._totals_of(i).counts() for i in range(self.params.n_agents)])
+
+    @property
+    def link_counters(self) -> dict[tuple[int, int], NDArray[np.int64]]:
+        """Per directed link j → i: (delivered, injected_drops, lost) as agent i reported them,
+        summed over its processes."""
+        out = {}
         for i in range(self.params.n_agents):
-            k = int(h[i])
-            while k < len(self.have) and self.have[k, i]:
-                k += 1
-            h[i] = k
-        return h.copy()
+            links = self._totals_of(i).links()
+            for (j, _), row in zip(self.params.neighbours(i), links, strict=True):
+                out[(i, j)] = row
+        return out
+
+    def held(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Per agent, the newest run of consecutive steps held: (begin, end), steps begin …
+        end − 1 (0, 0: none).  begin is 0 when it is held from step 0 on; a restarted agent's
+        run starts after the gap its first process left (or earlier, when there is none)."""
+        n_agents = self.params.n_agents
+        begin, end = np.zeros(n_agents, dtype=np.int64), np.zeros(n_agents, dtype=np.int64)
+        for i in range(n_agents):
+            have = self.have[:, i]
+            idx = np.flatnonzero(have)
+            if not idx.size:
+                continue
+            end[i] = idx[-1] + 1
+            holes = np.flatnonzero(~have[: end[i]])
+            begin[i] = holes[-1] + 1 if holes.size else 0
+        return begin, end
 
     def complete_upto(self) -> int:
         """The newest step k such that every step ≤ k has telemetry from every agent."""
@@ -127,6 +207,24 @@ class TraceAssembler:
     def missing(self) -> int:
         """(step, agent) records of the whole run not received (yet)."""
         return self.steps * self.params.n_agents - int(self.have.sum())
+
+    def missing_ranges(self, most: int = 3) -> str:
+        """Which steps are missing, per agent ("agent 2: 250-259, 300-309"; at most ``most``
+        ranges each), for the closing message of an incomplete run."""
+        parts = []
+        for i in range(self.params.n_agents):
+            have = np.zeros(self.steps, dtype=bool)
+            have[: len(self.have)] = self.have[:, i]
+            gone = np.flatnonzero(~have)
+            if not gone.size:
+                continue
+            cuts = np.flatnonzero(np.diff(gone) > 1)
+            firsts = np.concatenate([[gone[0]], gone[cuts + 1]])
+            lasts = np.concatenate([gone[cuts], [gone[-1]]])
+            shown = [f"{a}-{b}" if b > a else f"{a}" for a, b in zip(firsts, lasts, strict=True)]
+            more = f" and {len(shown) - most} more" if len(shown) > most else ""
+            parts.append(f"agent {i}: {', '.join(shown[:most])}{more}")
+        return "; ".join(parts)
 
     def write(
         self, out: Path, *, config: dict[str, Any], source: dict[str, Any], all_stages: bool = False
@@ -183,7 +281,8 @@ class TraceAssembler:
         steps done, both directions."""
         reported = self.have.sum(axis=0)  # steps each agent (as a receiver) has reported
         out = np.empty(len(self.params.edges))
+        link_counters = self.link_counters
         for e, (i, j) in enumerate(self.params.edges.tolist()):
-            used = self.link_counters[(i, j)][0] + self.link_counters[(j, i)][0]
+            used = link_counters[(i, j)][0] + link_counters[(j, i)][0]
             out[e] = used / max(int(reported[i] + reported[j]), 1)
         return out

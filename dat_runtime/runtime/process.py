@@ -218,6 +218,7 @@ class AgentSpec:
     collect_fraction: float
     start_at: float | None
     timeout_s: float
+    restart_wait_s: float  # lockstep: how long a neighbour that vanished is waited for (0: not)
     ready_timeout_s: float
     sensor: str  # simulated | external
     latency: int
@@ -242,6 +243,7 @@ class AgentSpec:
             collect_fraction=rt.collect_fraction,
             start_at=rt.start_at,
             timeout_s=rt.timeout_s,
+            restart_wait_s=rt.restart_wait_s or 0.0,
             ready_timeout_s=rt.ready_timeout_s,
             sensor=rt.sensor,
             latency=rt.latency,
@@ -376,6 +378,8 @@ def agent_main(
             telemetry_cache=rt.telemetry_cache,
             hold_when_cut_off=_mode(net) == "client",
             rejoin=rejoin,
+            final_step=rt.steps - 1,
+            vanished_wait=rt.restart_wait_s,
         )
     except BaseException:
         session.close()  # an open session left behind can hang the exit (NOTES.md)
@@ -438,13 +442,15 @@ def agent_main(
             # stay (and keep serving the telemetry cache) until the monitor holds every step:
             # a monitor that is down or restarting recovers them from the cache
             first = min(1.0, rt.monitor_outage_s)
-            held = transport.wait_acknowledged(result.steps_done, first)
+            held = transport.wait_acknowledged(result.steps_done, first, result.start)
             if held < result.steps_done:
                 _say(
                     f"agent {agent_id}: {result.steps_done} steps done, the monitor holds {held}; "
                     f"waiting for it (runtime.monitor_outage_s = {rt.monitor_outage_s:g} s)"
                 )
-                held = transport.wait_acknowledged(result.steps_done, rt.monitor_outage_s - first)
+                held = transport.wait_acknowledged(
+                    result.steps_done, rt.monitor_outage_s - first, result.start
+                )
             if held < result.steps_done:
                 _say(
                     f"agent {agent_id}: the monitor holds {held} of {result.steps_done} steps "
@@ -589,6 +595,13 @@ def monitor_main(
             while len(alive) < params.n_agents and time.monotonic() < until:
                 time.sleep(0.01)
                 poll_alive()
+            if len(alive) < params.n_agents:
+                # the history query reaches only these: an absent agent that still publishes is
+                # taken from its first live sample on (zenoh-ext starts a new source there)
+                _say(
+                    f"monitor: {len(alive)} of {params.n_agents} agents present when subscribing "
+                    f"(agents {sorted(alive)})"
+                )
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             keys.all_telemetry(rt.run),
@@ -719,27 +732,32 @@ class _Tally:
 
 
 class _Acks:
-    """The monitor's receipts: per agent, how many of its steps are in the journal (from step 0
-    on without a gap), sent when that grows and every second anyway (a receipt sent just as an
-    agent subscribes can be lost)."""
+    """The monitor's receipts: per agent, the newest run of its consecutive steps in the journal
+    (begin, end; begin 0 when held from step 0 on, later for a restarted agent whose predecessor
+    left a gap), sent when it changes and every second anyway (a receipt sent just as an agent
+    subscribes can be lost)."""
 
     def __init__(
         self, session: zenoh.Session, journal: Journal, asm: TraceAssembler, run: str, run_id: int
     ) -> None:
         self._session, self._journal, self._asm = session, journal, asm
         self._run, self._run_id = run, run_id
-        self._sent = np.zeros(asm.params.n_agents, dtype=np.int64)
+        self._sent = np.zeros((asm.params.n_agents, 2), dtype=np.int64)
         self._last, self._last_all = 0.0, 0.0
 
     def send(self, now: float, *, force: bool = False) -> None:
         if not force and now - self._last < 0.05:
             return
         self._last = now
-        held = self._asm.held()
+        begin, held = self._asm.held()
         every = force or now - self._last_all > 1.0
         if every:
             self._last_all = now
-        todo = [i for i in range(len(held)) if held[i] > 0 and (every or held[i] > self._sent[i])]
+        todo = [
+            i
+            for i in range(len(held))
+            if held[i] > 0 and (every or (begin[i], held[i]) != tuple(self._sent[i]))
+        ]
         if not todo:
             return
         self._journal.sync()  # a receipt only for what is on disk
@@ -747,10 +765,10 @@ class _Acks:
         for i in todo:
             self._session.put(
                 keys.ack(self._run, i),
-                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, []),
+                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, [begin[i]]),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-            self._sent[i] = held[i]
+            self._sent[i] = (begin[i], held[i])
 
 
 def _undeclare_all(*objs: Any) -> None:

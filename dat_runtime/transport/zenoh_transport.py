@@ -34,6 +34,15 @@ steps are counted as ``late``; payloads that fail validation (including a step m
 ``window`` away) as ``invalid``.  ``collect(m, deadline=t)`` (realtime) waits at most until
 ``time.monotonic() >= t``; whatever is missing then is lost.
 
+A neighbour that vanished (lockstep, ``vanished_wait`` > 0): one whose token disappears before its
+message for the run's last step (``final_step``) was heard is still waited for until
+``vanished_wait`` seconds after it vanished, once per disappearance, as a supervisor may be
+restarting it.  Meanwhile this agent holds, and so do its neighbours, which wait for it: the whole
+network stays at the step of the failure, and the restarted agent rejoins a run that is still
+together.  Without this, the part of the network beyond the failed agent (with no other path to the
+rest) ran on alone through the rest of the run in moments, a restarted agent found it finished, and
+the two parts tracked the averages of their own references.
+
 Falling out of step and back in (lockstep).  Two neighbours wait for each other as above only while
 they are *in step*.  A neighbour falls out of step when its message for a step was lost while its
 token was gone, and when its token reappears after being gone (a restarted process starts out of
@@ -249,6 +258,8 @@ class ZenohTransport:
         rejoin: bool = False,
         ask_every: float = 0.2,
         hold_when_cut_off: bool = False,
+        final_step: int | None = None,
+        vanished_wait: float = 0.0,
     ) -> None:
         keys.validate_run(run)
         nb = tuple(sorted(set(neighbours)))
@@ -294,6 +305,11 @@ class ZenohTransport:
         self._from_answers: dict[int, deque[int]] = {j: deque(maxlen=64) for j in nb}
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
+        self._final_step = final_step  # the run's last step: a neighbour heard at it is done
+        self._finished: set[int] = set()  # neighbours whose final-step message was heard
+        self._lockstep = True  # the current collect has no deadline
+        self._vanished_wait = float(vanished_wait)
+        self._vanished_at: dict[int, float] = {}  # j -> when its token was last seen to vanish
         self._cut_off_at = -math.inf  # when this session was last seen without a router
         self._reconnect_grace = 1.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
@@ -302,7 +318,7 @@ class ZenohTransport:
         self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
-        self._acked = 0  # steps the monitor said it holds
+        self._acked = (0, 0)  # the monitor holds steps [begin, end) of this agent
         fifo = zenoh.handlers.FifoChannel
         block = zenoh.CongestionControl.BLOCK
         try:
@@ -445,8 +461,10 @@ class ZenohTransport:
                 return
             time.sleep(0.01)
 
-    def acknowledged(self) -> int:
-        """How many of this agent's steps the monitor last said it holds (from step 0 on)."""
+    def acknowledged(self, first: int = 0) -> int:
+        """How many of this agent's steps from step ``first`` on, without a gap, the monitor last
+        said it holds (its ack names the newest run of consecutive steps it holds; ``first`` > 0:
+        a restarted agent's own steps, after the gap its predecessor left)."""
         while (sample := self._ack_sub.try_recv()) is not None:
             try:
                 msg = codec.decode(
@@ -460,17 +478,18 @@ class ZenohTransport:
                 )
             except CodecError:
                 continue
-            self._acked = max(self._acked, msg.step)
-        return self._acked
+            self._acked = (int(msg.values[0]), msg.step)  # one key, one sender: in order
+        begin, end = self._acked
+        return max(0, end - first) if begin <= first else 0
 
-    def wait_acknowledged(self, steps: int, timeout: float) -> int:
-        """Wait until the monitor holds ``steps`` steps of this agent, at most ``timeout`` s;
-        returns how many it holds (the agent's telemetry cache serves a restarted monitor
-        meanwhile)."""
+    def wait_acknowledged(self, steps: int, timeout: float, first: int = 0) -> int:
+        """Wait until the monitor holds this agent's ``steps`` steps from step ``first`` on, at
+        most ``timeout`` s; returns how many of them it holds (the agent's telemetry cache serves
+        a restarted monitor meanwhile)."""
         end = time.monotonic() + timeout
-        while self.acknowledged() < steps and time.monotonic() < end:
+        while self.acknowledged(first) < steps and time.monotonic() < end:
             time.sleep(0.01)
-        return self._acked
+        return min(self.acknowledged(first), steps)
 
     # -- per step --------------------------------------------------------------------------------
 
@@ -494,6 +513,7 @@ class ZenohTransport:
         if self._closed:
             raise TransportError("collect on a closed transport")
         self._step = step
+        self._lockstep = deadline is None
         start = time.monotonic()
         waiting = self._neighbours
         while True:
@@ -557,10 +577,20 @@ class ZenohTransport:
         step (see :meth:`start_at`)."""
         end = time.monotonic() + timeout
         answered: dict[int, int] = {}
+        # the tokens there now, from a complete liveliness query: the subscriber's history may
+        # still be coming in, and a neighbour not yet seen alive would not be asked (a rejoining
+        # agent would then miss the one far behind, which waits for it, and start far ahead)
+        asked_at = time.monotonic()
+        present = self._tokens_present(min(1.0, timeout))
         while True:
             self._poll_liveliness()
             now = time.monotonic()
-            live = [j for j in self._neighbours if j in self._alive]
+            live = [
+                j
+                for j in self._neighbours
+                if j in self._alive
+                or (j in present and self._vanished_at.get(j, -math.inf) < asked_at)
+            ]
             missing = [j for j in live if j not in answered]
             if (live and not missing) or now >= end:
                 return {j: answered[j] for j in live if j in answered}
@@ -584,6 +614,24 @@ class ZenohTransport:
                         answered[j] = self._newest[j]
             if missing and not any(j in answered for j in missing):
                 time.sleep(0.01)
+
+    def _tokens_present(self, timeout: float) -> set[int]:
+        """The neighbours whose liveliness token a (complete) liveliness query finds."""
+        found: set[int] = set()
+        try:
+            replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    j = keys.agent_of(str(reply.ok.key_expr), self._run)
+                except CodecError:
+                    continue
+                if j in self._counters:
+                    found.add(j)
+        except zenoh.ZError:
+            pass  # the session is closing
+        return found
 
     def start_at(self, step: int) -> None:
         """The next ``collect`` is for ``step`` (a rejoining agent that does not start at 0):
@@ -672,6 +720,8 @@ class ZenohTransport:
             self._leave_step(j)
         if msg.step > self._newest.get(j, -1):
             self._newest[j] = msg.step
+        if self._final_step is not None and msg.step >= self._final_step:
+            self._finished.add(j)
         pending = self._pending[j]
         if abs(msg.step - self._step) > self._window:
             # too far from this step to keep: from an in-step neighbour it cannot be one of its
@@ -702,7 +752,7 @@ class ZenohTransport:
     def _waits_for(self, j: int, start: float, now: float) -> bool:
         """Whether collect still waits for j's current-step message (see "out of step")."""
         if j in self._in_step:
-            return self._reachable(j, now) and now < start + self.timeout
+            return self._expected(j, now) and now < start + self.timeout
         newest = self._newest.get(j)
         if newest is not None and newest >= self._step:
             # j is at or past this step: its message is not coming on its key.  If j is only just
@@ -716,7 +766,20 @@ class ZenohTransport:
             # query can find no route to j's queryable yet)
             answered = self._answered_at.get(j, -math.inf) >= start
             return not answered and now < start + 5 * self._ask_every
-        return self._reachable(j, now) and now < self._heard[j] + self.timeout
+        return self._expected(j, now) and now < self._heard[j] + self.timeout
+
+    def _expected(self, j: int, now: float) -> bool:
+        """Whether j's message may still come: j is reachable, or (lockstep) j vanished less than
+        ``vanished_wait`` ago without having finished the run (see "A neighbour that vanished")."""
+        if self._reachable(j, now):
+            return True
+        gone = self._gone_since.get(j)
+        return (
+            self._lockstep
+            and gone is not None
+            and j not in self._finished
+            and now < gone + self._vanished_wait
+        )
 
     def _reachable(self, j: int, now: float) -> bool:
         """Whether j's message can still come: j is alive, or vanished less than the grace ago
@@ -790,6 +853,7 @@ class ZenohTransport:
                     changed = True
                     if j in self._seen:  # back after being gone: out of step until it shows
                         self._counters[j].back += 1
+                        self._finished.discard(j)
                         self._in_step.discard(j)
                         self._newest.pop(j, None)
                         self._heard[j] = time.monotonic()
@@ -798,6 +862,7 @@ class ZenohTransport:
                 self._seen.add(j)
                 self._gone_since.pop(j, None)
             else:
+                self._vanished_at[j] = time.monotonic()
                 if j in self._alive:
                     changed = True
                     self._gone_since[j] = time.monotonic()
