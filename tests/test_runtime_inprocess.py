@@ -155,3 +155,15 @@ def test_counters_add_up_over_an_agents_processes(order: str) -> None:
     # what an incomplete run's closing message names: agent 0's gap, the others' whole run
     assert asm.missing_ranges(most=2).startswith("agent 0: 30-39, 70-99; agent 1: 0-99;")
 
+
+def test_a_first_process_that_sent_one_batch_is_told_apart() -> None:
+    """Each batch names the step its process started at (received + lost is one per neighbour and
+    step): a killed process's single batch and its successor's first one, with equal counters,
+    are two processes."""
+    params = paper("algorithm.stages=3")
+    asm = TraceAssembler(params, 100)
+    asm.add(0, 0, _counted_batch(0, 10, 0))  # process 1: steps 0..9, then killed
+    asm.add(0, 40, _counted_batch(40, 9, 1))  # process 2 rejoined at 40
+    asm.add(0, 40, _counted_batch(40, 9, 1))  # a copy
+    got = dict(zip(telemetry.COUNTERS, asm.counters[0].tolist(), strict=True))
+    assert (got["received"], got["lost"]) == (19, 1)

@@ -34,31 +34,35 @@ _RECEIVED, _LOST = telemetry.COUNTERS.index("received"), telemetry.COUNTERS.inde
 
 
 class _Totals:
-    """One agent's counters summed over its processes, from batches taken in step order."""
+    """One agent's counters summed over its processes.
+
+    Within one process the counters are cumulative and received + lost grows by exactly one per
+    neighbour and step (every step collects once from every neighbour), so a batch of k steps
+    from step s whose counters say received + lost = d·c was sent by a process that started at
+    step s + k − c.  Batches are grouped by that start: each group's counters are its newest
+    (the elementwise maximum), and the totals are the sum over the groups.  Exact in any arrival
+    order, and a copy of a batch changes nothing.
+    """
 
     def __init__(self, degree: int) -> None:
-        self.base = np.zeros(len(telemetry.COUNTERS), dtype=np.int64)  # processes before
-        self.base_links = np.zeros((degree, len(telemetry.LINK_COUNTERS)), dtype=np.int64)
-        self.cur = np.zeros_like(self.base)  # the newest process's newest counters
-        self.cur_links = np.zeros_like(self.base_links)
-        self.last_step = -1
-        self.stale = False
+        self.degree = degree
+        n_links = len(telemetry.LINK_COUNTERS)
+        self.processes: dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]] = {}
+        self._zero = (
+            np.zeros(len(telemetry.COUNTERS), dtype=np.int64),
+            np.zeros((degree, n_links), dtype=np.int64),
+        )
 
-    def take(self, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
-        if counts[_RECEIVED] + counts[_LOST] < self.cur[_RECEIVED] + self.cur[_LOST]:
-            self.base += self.cur  # counters went down: a new process
-            self.base_links += self.cur_links
-            self.cur, self.cur_links = counts.copy(), links.copy()
-        else:
-            self.cur = np.maximum(self.cur, counts)
-            self.cur_links = np.maximum(self.cur_links, links)
-        self.last_step = step
+    def take(self, step: int, k: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
+        start = step + k - (counts[_RECEIVED] + counts[_LOST]) // self.degree if self.degree else 0
+        old_counts, old_links = self.processes.get(int(start), self._zero)
+        self.processes[int(start)] = (np.maximum(old_counts, counts), np.maximum(old_links, links))
 
     def counts(self) -> NDArray[np.int64]:
-        return self.base + self.cur
+        return sum((c for c, _ in self.processes.values()), self._zero[0])
 
     def links(self) -> NDArray[np.int64]:
-        return self.base_links + self.cur_links
+        return sum((lk for _, lk in self.processes.values()), self._zero[1])
 
 
 class TraceAssembler:
@@ -67,11 +71,7 @@ class TraceAssembler:
         self.steps = steps
         # storage grows with the run (doubling), so a long run costs only what it has recorded
         self._alloc(min(steps, 1024))
-        # every batch's counters (agent -> first step -> (counters, links)), and their totals
-        # over the agent's processes: see :meth:`_count`
-        self._batch_counts: list[dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]]] = [
-            {} for _ in range(params.n_agents)
-        ]
+        # each agent's counters summed over its processes (see _Totals)
         self._totals = [_Totals(len(params.neighbours(i))) for i in range(params.n_agents)]
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
@@ -114,45 +114,13 @@ class TraceAssembler:
         self.r_hat[idx, agent] = batch.r_hat[fresh]
         self.have[idx, agent] = True
         counts = np.array([batch.counters[c] for c in telemetry.COUNTERS], dtype=np.int64)
-        self._count(agent, step, counts, np.asarray(batch.links, dtype=np.int64))
+        self._totals[agent].take(step, k, counts, np.asarray(batch.links, dtype=np.int64))
         return len(idx)
-
-    def _count(
-        self, agent: int, step: int, counts: NDArray[np.int64], links: NDArray[np.int64]
-    ) -> None:
-        """Take a batch's counters into the agent's totals.
-
-        An agent's counters are cumulative within one process and start again at zero in a
-        restarted one, so the totals are the sum, over the agent's processes, of each one's
-        newest counters.  In step order, a new process shows as counters going down (received +
-        lost, one per neighbour and step, only grows within a process; a first process that sent
-        a single batch is not told apart, and only that batch is missed).  Batches arriving in
-        step order are counted at once; one arriving out of order (recovered from a cache) has
-        the totals recomputed from every batch when they are next read.
-        """
-        seen = self._batch_counts[agent]
-        if step in seen:
-            return  # a copy (journal replay, cache recovery): the first one counts
-        seen[step] = (counts, links)
-        tot = self._totals[agent]
-        if tot.stale or step < tot.last_step:
-            tot.stale = True
-        else:
-            tot.take(step, counts, links)
-
-    def _totals_of(self, agent: int) -> _Totals:
-        tot = self._totals[agent]
-        if tot.stale:
-            tot = _Totals(len(self.params.neighbours(agent)))
-            for step, (counts, links) in sorted(self._batch_counts[agent].items()):
-                tot.take(step, counts, links)
-            self._totals[agent] = tot
-        return tot
 
     @property
     def counters(self) -> NDArray[np.int64]:
         """Per agent, its counters (:data:`telemetry.COUNTERS`) summed over its processes."""
-        return np.array([self._totals_of(i).counts() for i in range(self.params.n_agents)])
+        return np.array([self._totals[i].counts() for i in range(self.params.n_agents)])
 
     @property
     def link_counters(self) -> dict[tuple[int, int], NDArray[np.int64]]:
@@ -160,7 +128,7 @@ class TraceAssembler:
         summed over its processes."""
         out = {}
         for i in range(self.params.n_agents):
-            links = self._totals_of(i).links()
+            links = self._totals[i].links()
             for (j, _), row in zip(self.params.neighbours(i), links, strict=True):
                 out[(i, j)] = row
         return out
