@@ -7,7 +7,9 @@ For each case the bare lockstep exchange (bench/bench_exchange.py: the same numb
 on the same path graph, the same payload size, no algorithm) is measured first, then a real
 ``dat-runtime run`` of the paper's algorithm on a path graph of N agents.  Each agent reports its
 steady step rate (after a warm-up), its main thread's CPU time per step and its memory when it
-ends; the run's rate is the slowest agent's, as in the bare exchange.  Printed for the two Kalman
+ends; the run's rate is the slowest agent's, as in the bare exchange.  Each case is measured in
+``--repeat`` interleaved rounds (default 3) and the medians are printed, with their range: on a
+small machine one lockstep rate varies by ±25% from run to run.  Printed for the two Kalman
 filters an agent can run (numpy, the default, and filterpy, which loads SciPy): the rate, its
 ratio to the bare exchange (target ≥ 0.6), the CPU time per step and the memory per agent
 process (target ≤ 60 MB resident).
@@ -77,29 +79,45 @@ def run_rate(
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="a fifth of the steps, one repeat")
+    ap.add_argument(
+        "--repeat", type=int, default=3, help="rounds of bare, numpy and filterpy per case"
+    )
     args = ap.parse_args()
+    repeat = 1 if args.quick else max(1, args.repeat)
     cases = [(4, 10, 3000), (4, 100, 3000), (16, 10, 1000)]
     print(
-        "steps/s of the slowest agent (ratio to the bare exchange), main-thread CPU µs per step, "
-        "memory per agent process (RSS/USS MB; USS = not shared)"
+        f"{repeat} interleaved rounds per case (bare, run with each filter), medians: steps/s of "
+        "the slowest agent (the ratio of the medians to the bare exchange's), main-thread CPU µs "
+        "per step, memory per agent process (RSS/USS MB; USS = not shared)"
     )
     print(f"{'case':<13}{'bare':>14} | {'run, numpy KF (default)':>36} | {'run, filterpy KF':>36}")
+    med = statistics.median
     for n_agents, stages, steps in cases:
         if args.quick:
             steps //= 5
-        bare = bare_exchange(k=n_agents, n=stages, steps=steps)
-        bare_cpu = statistics.mean(bare.cpu_us_per_step)
+        bare, runs = [], {"numpy": [], "filterpy": []}
+        for _ in range(repeat):  # interleaved: a slow spell of the machine hits all three
+            bare.append(bare_exchange(k=n_agents, n=stages, steps=steps))
+            for kalman, out in runs.items():
+                out.append(run_rate(n_agents, stages, steps, kalman))
+        bare_rate = med(b.steps_per_s for b in bare)
+        bare_cpu = med(statistics.mean(b.cpu_us_per_step) for b in bare)
         cells = []
-        for kalman in ("numpy", "filterpy"):
-            rate, cpu, rss, uss = run_rate(n_agents, stages, steps, kalman)
-            ratio = rate / bare.steps_per_s
+        for rows in runs.values():
+            rate, cpu, rss, uss = (med(r[i] for r in rows) for i in range(4))
+            ratio = rate / bare_rate
             cells.append(f"{rate:5.0f} ({ratio:4.2f}×) {cpu:4.0f} µs {rss:5.1f}/{uss:4.1f} MB")
         print(
-            f"N={n_agents:<3d} n={stages:<4d}{bare.steps_per_s:>6.0f} {bare_cpu:4.0f} µs | "
+            f"N={n_agents:<3d} n={stages:<4d}{bare_rate:>6.0f} {bare_cpu:4.0f} µs | "
             f"{cells[0]:>36} | {cells[1]:>36}",
             flush=True,
         )
+        if repeat > 1:
+            ranges = {"bare": [b.steps_per_s for b in bare]}
+            ranges |= {k: [r[0] for r in v] for k, v in runs.items()}
+            spread = [f"{k} {min(v):.0f}–{max(v):.0f}" for k, v in ranges.items()]
+            print(f"{'':13}range: " + ", ".join(spread), flush=True)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import sys
 import time
@@ -69,6 +70,10 @@ __all__ = [
 
 ATTEMPT_MS = 1000
 """A client's connection attempt lasts this long; between attempts signals are handled."""
+
+_TICK_S = 0.05
+"""The monitor's longest sleep while no telemetry comes: it then sends acks, checks liveliness and
+reports progress."""
 
 
 class Stopped(Exception):
@@ -602,10 +607,14 @@ def monitor_main(
                     f"monitor: {len(alive)} of {params.n_agents} agents present when subscribing "
                     f"(agents {sorted(alive)})"
                 )
+        # queued by the subscriber's callback: the loop below sleeps until telemetry arrives (or
+        # a housekeeping tick), it does not poll (a monitor waking every few ms slowed the agents
+        # it shares the cores with)
+        inbox: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             keys.all_telemetry(rt.run),
-            zenoh.handlers.FifoChannel(65536),
+            inbox.put,
             history=zenoh.ext.HistoryConfig(detect_late_publishers=False),
             recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
             subscriber_detection=True,
@@ -615,10 +624,16 @@ def monitor_main(
         if announce:
             _announce("READY")
 
-        def take() -> bool:
-            """Drain the queued telemetry into the assembler and the journal."""
+        def take(wait: float = 0.0) -> bool:
+            """Drain the queued telemetry into the assembler and the journal; with ``wait``,
+            first wait up to that long for some."""
+            try:
+                samples = [inbox.get(timeout=wait)] if wait > 0 else []
+            except queue.Empty:
+                return False
+            samples += [inbox.get_nowait() for _ in range(inbox.qsize())]  # the one consumer
             batch = []
-            while (sample := sub.try_recv()) is not None:
+            for sample in samples:
                 rec = _take_telemetry(asm, sample, run_id, rt.run, steps, started, tally)
                 if rec is not None:
                     batch.append(rec)
@@ -629,9 +644,11 @@ def monitor_main(
         # until then the monitor waits ready_timeout_s as well
         last_data = time.monotonic() + (0.0 if seen else rt.ready_timeout_s)
         last_report = 0.0
+        idle = False
         try:
             while not asm.done():
-                got = take()
+                got = take(_TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
+                idle = not got
                 first = not seen
                 poll_alive()
                 now = time.monotonic()
@@ -643,8 +660,6 @@ def monitor_main(
                     break  # every agent that was here is gone, and nothing more is arriving
                 elif now - last_data > idle_timeout_s:
                     break
-                else:
-                    time.sleep(0.002)
                 acks.send(now)
                 if hb is not None:
                     hb.step(asm.complete_upto() + 1)
