@@ -77,7 +77,7 @@ apart): it is out of step from then on.
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
 session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
 because *this* agent is cut off, e.g. the router restarts or this host's link is down) and is
-waited for as if it were live and silent, also during 1 s after the router is back (the tokens
+waited for as if it were live and silent, also during 3 s after the router is back (the tokens
 come back a moment after it).  In peer mode a vanished token cannot be told apart from
 a lost link, so there it always means gone.
 
@@ -311,7 +311,8 @@ class ZenohTransport:
         self._vanished_wait = float(vanished_wait)
         self._vanished_at: dict[int, float] = {}  # j -> when its token was last seen to vanish
         self._cut_off_at = -math.inf  # when this session was last seen without a router
-        self._reconnect_grace = 1.0
+        # the neighbours' tokens come back after the router: within ~1 s idle, later under load
+        self._reconnect_grace = 3.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
         # behind also gets the message for its step (both may have been put during an outage)
         self._latest: deque[bytes] = deque(maxlen=_ANSWER_DEPTH)
