@@ -32,6 +32,20 @@ def paper_params() -> Params:
     return paper()
 
 
+def stop(proc) -> None:
+    """Stop a process a test started, if it still runs: SIGTERM, then SIGKILL after 30 s."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 # not DAT_*: the launcher keeps DAT_* settings from its children, and the mark must reach them
 _SESSION_MARK = "TEST_SESSION_OF_DAT_RUNTIME"
 

@@ -24,6 +24,7 @@ from dat_runtime.core import theory
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
 from .conftest import paper
+from .conftest import stop as _stop
 
 
 def _children(pid: int) -> list[int]:
@@ -69,16 +70,6 @@ class _Lines:
     def text(self) -> str:
         with self._cond:
             return "\n".join(self.lines)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def _cli(*args: str, stdin: int | None = None) -> subprocess.Popen:

@@ -31,7 +31,7 @@ from dat_runtime.sim import simulate
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, make_config
 
-from .conftest import paper
+from .conftest import paper, stop
 from .test_run import cli, start
 
 
@@ -381,6 +381,8 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
     steps, seed, victim, out = 4000, 11, 2, tmp_path / "recover"
     args = ["run", "--security-dir", str(layout.root), "--steps", str(steps), "--seed", str(seed)]
     args += ["--restart", "on-failure", "--set", "runtime.run='recover'", "--out", str(out)]
+    # batches of 10 steps: the monitor's outage then spans batches it must recover from the caches
+    args += ["--set", "runtime.telemetry_every=10"]
     proc = start(*args)
     try:
         err = _Lines(proc.stderr)
@@ -401,13 +403,7 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
         stdout.until_closed(30)
         err.until_closed(30)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop(proc)
     assert proc.returncode == 0, err.text()
     # every agent got the restarted monitor's receipt (acks pass the policy): none waited it out
     assert "(runtime.monitor_outage_s); exiting" not in err.text()
