@@ -80,20 +80,35 @@ class Stopped(Exception):
     """SIGTERM or SIGINT arrived."""
 
 
+def _ignored(signum: int, frame: Any) -> None:
+    pass
+
+
 def ignore_signals() -> None:
-    """From now on SIGTERM, SIGINT and SIGHUP are ignored (used while writing results)."""
+    """From now on SIGTERM, SIGINT and SIGHUP are ignored (used while writing results).
+
+    By a handler that does nothing, not SIG_IGN: a signal that arrived just before, whose Python
+    handler has not run yet, would otherwise raise "OSError: Signal 15 ignored due to race
+    condition" wherever the main thread is.
+    """
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
+        signal.signal(sig, _ignored)
 
 
 def on_signals(*, die_with_parent: bool = False) -> None:
     """Turn SIGTERM, SIGINT and SIGHUP into :class:`Stopped` in the main thread.
+
+    Only the first: the ones after it are ignored, so a second signal cannot cut short the clean
+    stop the first began (a terminal's Ctrl-C reaches a whole process group, and the launcher's
+    SIGTERM then follows it; it used to interrupt an agent's last telemetry flush).  SIGKILL
+    still ends a process.
 
     ``die_with_parent``: ask Linux to send SIGTERM when the parent (a launcher) dies, even by
     SIGKILL, so a launched process is never left behind.
     """
 
     def handler(signum: int, frame: Any) -> None:
+        ignore_signals()
         raise Stopped(signal.Signals(signum).name)
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
