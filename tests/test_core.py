@@ -136,6 +136,7 @@ def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) ->
         window = cache.window(start, start + length)
         np.testing.assert_array_equal(window, schedule.values(np.arange(start, start + length)))
         assert cache.value(start) == float(schedule.values(np.array([start]))[0])
+        assert cache.values(start, start + length) == window.tolist()
 
 
 def test_link_counters_copy_total_and_dict() -> None:

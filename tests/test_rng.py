@@ -79,3 +79,21 @@ def test_scalar_draws_equal_the_vectorised_ones(seed: int, agent: int, step: int
     keys = [int(k) for k in key] * 2
     expected = drops.delivered_at(np.array(keys, dtype=np.uint64), np.array(thresh), step)
     assert drops.delivered_ints(keys, thresh, step) == expected.tolist()
+
+
+def test_step_table_rows_are_the_function_of_their_step() -> None:
+    """Chunked per-step rows: the same values at any step, in any order, across chunk edges."""
+    made = []
+
+    def make(steps: np.ndarray) -> list[tuple[int, int]]:
+        made.append(int(steps[0]))
+        return [(int(s), int(rng.bits_int(7, int(s)))) for s in steps]
+
+    table = rng.StepTable(make, chunk=5)
+    for m in [0, 1, 4, 5, 9, 3, 12, 11, 10, 100, 2**40]:
+        assert table[m] == (m, rng.bits_int(7, m))
+    assert made == [0, 5, 3, 12, 11, 10, 100, 2**40]  # a chunk is made only when left
+    with pytest.raises(IndexError):
+        table[-1]
+    with pytest.raises(ValueError):
+        rng.StepTable(make, chunk=0)

@@ -179,6 +179,24 @@ def test_shim_drops_are_core_drops(model: str) -> None:
 
 
 @pytest.mark.parametrize("model", ["per-link", "per-direction"])
+def test_theta_is_the_core_draw_across_chunks_and_backwards(model: str) -> None:
+    """The shim draws θ a chunk of steps at a time: any step, in any order, is the core's θ."""
+    from types import SimpleNamespace
+
+    seed, p, nbrs = 21, np.array([0.25, 0.6, 0.0]), [0, 2, 5]
+    shim = FaultShim(
+        SimpleNamespace(agent=3, neighbours=tuple(nbrs)),
+        seed=seed,
+        drop_prob=dict(zip(nbrs, p.tolist(), strict=True)),
+        model=model,
+    )
+    keys = drops.link_keys(seed, 0, 3, np.array(nbrs), model)
+    steps = [*range(0, 2100, 7), 1023, 1024, 5, 2**40, 2**40 - 1, 0]
+    for m in steps:
+        assert shim.theta(m).tolist() == drops.delivered(keys, p, m).tolist(), m
+
+
+@pytest.mark.parametrize("model", ["per-link", "per-direction"])
 @pytest.mark.parametrize("p", [0.05, 0.5, 0.9])
 def test_empirical_drop_rate_within_5_sigma(model: str, p: float) -> None:
     steps = 3000

@@ -15,7 +15,6 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from dat_runtime.core.algorithm import decide, predict_reference, predict_state
 from dat_runtime.core.delay import DelayLine
 from dat_runtime.core.kalman import NumpyScalarKalman, ScalarKalman
 from dat_runtime.core.params import Mode, Params
@@ -68,13 +67,16 @@ class AgentCore:
                 f"run has tau = {params.tau} and {params.stages} stages"
             )
         self.line = command  # decisions in flight to the plant: u(m) … u(m+τ−1)
-        self._cons, self._diff, self._u = (np.zeros(params.stages) for _ in range(3))
         self.r_est = float("nan")  # the reference value decisions use at step m (r̂(m) or z/h)
         self.x_out = self.x.copy()  # what was published at step m
         self._r_out = float("nan")
-
-    def _v(self, k0: int, k1: int) -> NDArray[np.float64]:
-        return self._v_cache.window(k0, k1)
+        # the per-step path is a few dozen numpy calls on short arrays, and their fixed cost is
+        # what an agent process spends its step on: buffers, and plain floats where they do
+        self._kalman = mode.uses_kalman
+        self._predictor = mode.uses_predictor and params.tau > 0
+        self._k_x, self._k_r = float(params.k_x), float(params.k_r)
+        self._eps, self._alpha = float(params.eps), float(params.alpha)
+        self._u, self._sum, self._tmp = (np.zeros(params.stages) for _ in range(3))
 
     def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
         """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m).
@@ -82,8 +84,7 @@ class AgentCore:
         ``z = None``: no measurement this step (an external sensor was silent); the Kalman filter
         only predicts, and the filter-less modes keep their last value.
         """
-        p, tau = self._p, self._p.tau
-        if not self.mode.uses_kalman:
+        if not self._kalman:
             if z is not None:
                 self.r_est = z / self._h
             elif self.r_est != self.r_est:  # nothing measured yet: start from the initial estimate
@@ -92,29 +93,50 @@ class AgentCore:
             self.r_est = self.kf.step(self._v_cache.value(m - 1), z)  # eq4-4
         else:
             self.r_est = self.kf.r_hat  # r̂(0): the configured initial estimate
-        if self.mode.uses_predictor and tau > 0:
-            v = self._v(m, m + tau)
-            self.r_pred1 = float(predict_reference(self.r_pred1, self.r_est, v[0], p.k_r))
-            self._r_out = self.r_pred1 + float(v[1:].sum())  # eq4-3 for r̂(m+τ|m)
-            predict_state(self.x_hat1, self.x, self.line.applied, p.k_x, out=self.x_hat1)  # eq4-2
-            self.x_out = self.x_hat1 + self.line.ahead_sum  # eq4-3: x̂(m+τ|m)
+        if self._predictor:
+            v = self._v_cache.values(m, m + self._p.tau)  # v(m) … v(m+τ−1)
+            r_pred1 = self.r_pred1
+            self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v[0]
+            self._r_out = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
+            # eq4-2: x̂(m+1|m) = x̂(m|m−1) + k_x (x(m) − x̂(m|m−1)) + u(m)   (as predict_state)
+            x_hat1, gain = self.x_hat1, self._tmp
+            np.subtract(self.x, x_hat1, out=gain)
+            gain *= self._k_x
+            x_hat1 += gain
+            x_hat1 += self.line.applied
+            self.x_out = x_hat1 + self.line.ahead_sum  # eq4-3: x̂(m+τ|m)
         else:
             self._r_out = self.r_est
             self.x_out = self.x.copy()
         return self.x_out
 
     def decide_and_apply(self, m: int, inbox: Mapping[int, NDArray[np.float64] | None]) -> None:
-        """Step m, second half: decide u(m+τ) from the delivered predictions, apply u(m)."""
-        x_out, cons, diff = self.x_out, self._cons, self._diff  # buffers: no arrays made per step
-        cons.fill(0.0)
+        """Step m, second half: decide u(m+τ) from the delivered predictions, apply u(m).
+
+        eq4-1 as :func:`~dat_runtime.core.algorithm.decide`, regrouped for one agent:
+        u = ε Σ_j θ_ij x̂_j − (ε Σ_j θ_ij + α) x̂_i + α (r̂, x̂_i^1, …, x̂_i^{n−1}).
+        """
+        x_out, u, acc = self.x_out, self._u, self._sum
+        delivered = 0
         for j in sorted(inbox):
             x_j = inbox[j]
             if x_j is not None:  # θ_ij(m) = 1
-                cons += np.subtract(x_out, x_j, out=diff)
-        p = self._p
-        u_new = decide(x_out, np.float64(self._r_out), cons, p.eps, p.alpha, out=self._u)
+                if delivered:
+                    acc += x_j
+                else:
+                    np.copyto(acc, x_j)
+                delivered += 1
+        eps, alpha = self._eps, self._alpha
+        np.multiply(x_out, -(eps * delivered + alpha), out=u)
+        if delivered:
+            acc *= eps
+            u += acc
+        shifted = self._tmp[1:]
+        np.multiply(x_out[:-1], alpha, out=shifted)
+        u[1:] += shifted
+        u[0] += alpha * self._r_out
         if self.line is None:
-            self.x += u_new  # τ = 0: applied in the step it is made
+            self.x += u  # τ = 0: applied in the step it is made
         else:
             self.x += self.line.applied  # eq4-5: x(m+1) = x(m) + u(m)
-            self.line.push(u_new)
+            self.line.push(u)

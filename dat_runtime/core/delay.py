@@ -23,6 +23,8 @@ class DelayLine:
             raise ValueError("a delay line needs tau >= 1")
         self.tau = tau
         self._buf = np.zeros((tau, *shape))
+        # a view of each slot, made once (an agent pushes each step); [k, ...] is a view for 0-d too
+        self._slots = [self._buf[k, ...] for k in range(tau)]
         self._head = 0  # slot of u(m)
         # Σ_{l=1}^{τ-1} u(m+l): what eq4-3 adds on top of x̂(m+1|m) to reach x̂(m+τ|m)
         self._ahead = np.zeros(shape)
@@ -30,7 +32,7 @@ class DelayLine:
     @property
     def applied(self) -> NDArray[np.float64]:
         """u(m): the decision made at m − τ, applied at step m (a view; do not modify)."""
-        return self._buf[self._head]
+        return self._slots[self._head]
 
     @property
     def ahead_sum(self) -> NDArray[np.float64]:
@@ -43,10 +45,10 @@ class DelayLine:
 
     def push(self, u_new: NDArray[np.float64]) -> None:
         """Store u(m+τ) in the slot of the applied u(m) and advance to step m+1."""
-        slot = self._head
+        slots, slot = self._slots, self._head
         self._head = (slot + 1) % self.tau
         if self.tau > 1:
             # the look-ahead window moves from {m+1..m+τ-1} to {m+2..m+τ}
-            self._ahead -= self._buf[self._head]
+            self._ahead -= slots[self._head]
             self._ahead += u_new
-        self._buf[slot] = u_new
+        np.copyto(slots[slot], u_new)

@@ -78,19 +78,37 @@ class ScheduleCache:
         self._chunk = chunk
         self._k0 = 0
         self._v = schedule.values(np.arange(chunk))
+        self._list: list[float] = self._v.tolist()
+
+    def _cover(self, k0: int, k1: int) -> bool:
+        """Move the chunk to start at ``k0`` if [k0, k1) is outside it; False if it cannot hold
+        that window."""
+        if self._k0 <= k0 and k1 <= self._k0 + self._chunk:
+            return True
+        if k1 - k0 > self._chunk:
+            return False
+        self._k0 = k0
+        self._v = self._schedule.values(np.arange(k0, k0 + self._chunk))
+        self._list = self._v.tolist()
+        return True
 
     def window(self, k0: int, k1: int) -> NDArray[np.float64]:
         """v(k) for k in [k0, k1) (a view when it lies in the current chunk)."""
-        if not (self._k0 <= k0 and k1 <= self._k0 + self._chunk):
-            if k1 - k0 > self._chunk:
-                return self._schedule.values(np.arange(k0, k1))
-            self._k0 = k0
-            self._v = self._schedule.values(np.arange(k0, k0 + self._chunk))
+        if not self._cover(k0, k1):
+            return self._schedule.values(np.arange(k0, k1))
         return self._v[k0 - self._k0 : k1 - self._k0]
+
+    def values(self, k0: int, k1: int) -> list[float]:
+        """:meth:`window` as a list of floats."""
+        if not self._cover(k0, k1):
+            return self._schedule.values(np.arange(k0, k1)).tolist()
+        return self._list[k0 - self._k0 : k1 - self._k0]
 
     def value(self, k: int) -> float:
         """v(k)."""
-        return float(self.window(k, k + 1)[0])
+        if not self._k0 <= k < self._k0 + self._chunk:
+            self._cover(k, k + 1)
+        return self._list[k - self._k0]
 
 
 def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -26,6 +28,8 @@ __all__ = [
     "normal_pair",
     "bits_int",
     "normal_pair_int",
+    "normal_pair_of_bits",
+    "StepTable",
     "stream_key",
     "uniform",
 ]
@@ -130,7 +134,43 @@ def bits_int(key: int, step: int) -> int:
 
 def normal_pair_int(key: int, step: int) -> tuple[float, float]:
     """:func:`normal_pair` for one key and step (libm's log/cos/sin: equal to numpy's to an ulp)."""
-    u1 = (float(bits_int(key, 2 * step) >> 11) + 0.5) * _TWO_M53
-    angle = float(bits_int(key, 2 * step + 1) >> 11) * (2.0 * math.pi * _TWO_M53)
+    return normal_pair_of_bits(bits_int(key, 2 * step), bits_int(key, 2 * step + 1))
+
+
+def normal_pair_of_bits(b1: int, b2: int) -> tuple[float, float]:
+    """:func:`normal_pair_int` from its two draws ``b1 = bits(key, 2·step)`` and
+    ``b2 = bits(key, 2·step + 1)`` (Python integers, e.g. a :class:`StepTable` of :func:`bits`)."""
+    u1 = (float(b1 >> 11) + 0.5) * _TWO_M53
+    angle = float(b2 >> 11) * (2.0 * math.pi * _TWO_M53)
     rho = math.sqrt(-2.0 * math.log(u1))
     return rho * math.cos(angle), rho * math.sin(angle)
+
+
+Row = TypeVar("Row")
+
+
+class StepTable(Generic[Row]):
+    """Per-step values of a pure function of the step, made ``chunk`` steps at a time.
+
+    ``make(steps)`` gets a uint64 array of consecutive steps and returns one row per step (a
+    list).  An agent process needs a few draws per step: one vectorised call per chunk costs far
+    less than numpy's (or Python's integer) per-call cost every step, and since every draw is a
+    pure function of its step the values are the same in any order (moving back re-makes a chunk).
+    """
+
+    def __init__(self, make: Callable[[NDArray[np.uint64]], list[Row]], chunk: int = 1024) -> None:
+        if chunk < 1:
+            raise ValueError("a step table needs chunk >= 1")
+        self._make = make
+        self._chunk = chunk
+        self._k0 = 0
+        self._rows: list[Row] = []
+
+    def __getitem__(self, step: int) -> Row:
+        i = step - self._k0
+        if not 0 <= i < len(self._rows):
+            if step < 0:
+                raise IndexError(f"step {step} < 0")
+            self._k0, i = step, 0
+            self._rows = self._make(np.arange(step, step + self._chunk, dtype=np.uint64))
+        return self._rows[i]

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from dat_runtime.core import rng
 from dat_runtime.core.network import agent_sensor
 from dat_runtime.core.params import Params
@@ -31,7 +33,15 @@ class SimulatedSensor:
     def __init__(self, params: Params, agent_id: int, seed: int) -> None:
         model = agent_sensor(params, agent_id, seed)
         key, sd_v, sd_w = model.noise_parameters()
-        self._key, self._sd_v, self._sd_w = int(key[0]), float(sd_v[0]), float(sd_w[0])
+        self._sd_v, self._sd_w = float(sd_v[0]), float(sd_w[0])
+        one = key[:1]
+
+        def draws(steps: np.ndarray) -> list[tuple[int, int]]:  # rng.normal_pair_int's two draws
+            twice = steps * np.uint64(2)
+            first = rng.bits(one, twice).tolist()
+            return list(zip(first, rng.bits(one, twice + np.uint64(1)).tolist(), strict=True))
+
+        self._draws = rng.StepTable(draws)
         self._h = float(params.h[agent_id])
         self._r = float(model.r[0])
         self._v = ScheduleCache(params.inputs[agent_id])
@@ -39,7 +49,7 @@ class SimulatedSensor:
 
     def read(self, m: int) -> tuple[float | None, float]:
         """(z(m), r(m)): z(m) = h r(m) + ϑ(m)  (eq3-4)."""
-        n_v, n_w = rng.normal_pair_int(self._key, m)
+        n_v, n_w = rng.normal_pair_of_bits(*self._draws[m])
         self._w = n_w * self._sd_w
         return self._h * self._r + n_v * self._sd_v, self._r
 

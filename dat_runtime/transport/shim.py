@@ -166,9 +166,11 @@ class FaultShim:
             p = [_check_prob("drop probability", drop_prob)] * len(self._neighbours)
         self._p = np.asarray(p, dtype=np.float64)
         self._keys = drops.link_keys(seed, trial, self._agent, nb, model)
-        # a few links per agent: draw in Python integers (numpy's call overhead would dominate)
-        self._key_ints = [int(k) for k in np.atleast_1d(self._keys)]
-        self._thresh = [int(t) for t in np.atleast_1d(drops.threshold(self._p))]
+        # a few links per agent: θ of a chunk of steps at once (numpy's per-call cost would
+        # dominate a per-step draw), one row of kept flags per step
+        keys = np.atleast_1d(self._keys)[:, None]
+        thresh = np.atleast_1d(drops.threshold(self._p))[:, None]
+        self._kept = rng.StepTable(lambda steps: drops.delivered_at(keys, thresh, steps).T.tolist())
         self._latency = latency
         self._burst = (
             BurstChannel(burst, seed, trial, self._agent, nb, model) if burst is not None else None
@@ -202,7 +204,7 @@ class FaultShim:
 
     def theta(self, step: int) -> NDArray[np.bool_]:
         """θ_ij(step) for each neighbour j, in ``neighbours`` order (eq3-2; no burst, no state)."""
-        return np.array(drops.delivered_ints(self._key_ints, self._thresh, step), dtype=bool)
+        return np.array(self._kept[step], dtype=bool)
 
     def collect(self, step: int, deadline: float | None = None) -> Inbox:
         """Inner inbox of step ``step - latency`` with θ_ij(step) = 0 entries set to None."""
@@ -216,8 +218,7 @@ class FaultShim:
                 del self._held[s]
         else:
             source = inbox
-        # eq3-2: θ_ij(m) = 1 with probability 1 − p_ij (as theta(), without numpy: a few links)
-        keep = drops.delivered_ints(self._key_ints, self._thresh, step)
+        keep = self._kept[step]  # eq3-2: θ_ij(m) = 1 with probability 1 − p_ij, as theta()
         if self._burst is not None:
             keep = [k and b for k, b in zip(keep, self._burst.advance(step).tolist(), strict=True)]
         out: Inbox = {}
