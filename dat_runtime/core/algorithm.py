@@ -1,7 +1,9 @@
-"""The paper's per-step equations, written once for any batch shape (one agent is a batch of one).
+"""The paper's per-step equations for any batch shape (the simulator's numpy engine).
 
 Shapes: stage arrays are ``(..., n)``, reference values ``(...)``.  ``out`` arguments let the
-simulator work in place; results are identical either way.
+simulator work in place; results are identical either way.  One agent's
+:class:`~dat_runtime.core.agent.AgentCore` computes the same equations regrouped for a single row
+(fewer numpy calls per step); tests hold the two equal.
 """
 
 from __future__ import annotations
