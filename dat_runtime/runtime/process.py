@@ -75,6 +75,15 @@ _TICK_S = 0.05
 """The monitor's longest sleep while no telemetry comes: it then sends acks, checks liveliness and
 reports progress."""
 
+_COALESCE_S = 0.005
+"""Woken by telemetry, the monitor waits this long before it takes what came: the agents of a
+lockstep run send their batches of the same steps within a few ms, and one wake for all of them
+costs less on the cores it shares with the agents than one wake each."""
+
+_ACK_EVERY_S = 0.2
+"""The monitor's receipts go out at most this often (each is an fsync of the journal and a put per
+agent); the agents need them only when they finish, and the last ones are sent at once."""
+
 
 class Stopped(Exception):
     """SIGTERM or SIGINT arrived."""
@@ -646,6 +655,8 @@ def monitor_main(
                 samples = [inbox.get(timeout=wait)] if wait > 0 else []
             except queue.Empty:
                 return False
+            if samples:
+                time.sleep(_COALESCE_S)  # the other agents' batches of these steps are coming
             samples += [inbox.get_nowait() for _ in range(inbox.qsize())]  # the one consumer
             batch = []
             for sample in samples:
@@ -776,7 +787,7 @@ class _Acks:
         self._last, self._last_all = 0.0, 0.0
 
     def send(self, now: float, *, force: bool = False) -> None:
-        if not force and now - self._last < 0.05:
+        if not force and now - self._last < _ACK_EVERY_S:
             return
         self._last = now
         begin, held = self._asm.held()
