@@ -382,7 +382,7 @@ def _supervise(
                 codes[i] = rc
         if time.monotonic() > end:
             raise TransportError(f"the agents did not finish within {limit:.0f} s")
-        time.sleep(0.02)
+        time.sleep(0.1)  # a restart 0.1 s later changes nothing; the launcher shares the cores
     return codes
 
 
