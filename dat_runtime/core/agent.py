@@ -74,8 +74,14 @@ class AgentCore:
         # what an agent process spends its step on: buffers, and plain floats where they do
         self._kalman = mode.uses_kalman
         self._predictor = mode.uses_predictor and params.tau > 0
-        self._k_x, self._k_r = float(params.k_x), float(params.k_r)
-        self._eps, self._alpha = float(params.eps), float(params.alpha)
+        self._k_r, self._eps_f, self._alpha_f = (
+            float(c) for c in (params.k_r, params.eps, params.alpha)
+        )
+        # the array-side gains as 0-d arrays: numpy multiplies by them faster than by a Python float
+        self._k_x, self._eps, self._alpha = (
+            np.array(float(c)) for c in (params.k_x, params.eps, params.alpha)
+        )
+        self._own_gain: list[NDArray[np.float64]] = []  # −(ε k + α) for k delivered predictions
         self._u, self._sum, self._tmp = (np.zeros(params.stages) for _ in range(3))
 
     def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
@@ -126,17 +132,23 @@ class AgentCore:
                 else:
                     np.copyto(acc, x_j)
                 delivered += 1
-        eps, alpha = self._eps, self._alpha
-        np.multiply(x_out, -(eps * delivered + alpha), out=u)
+        np.multiply(x_out, self._own(delivered), out=u)
         if delivered:
-            acc *= eps
+            acc *= self._eps
             u += acc
         shifted = self._tmp[1:]
-        np.multiply(x_out[:-1], alpha, out=shifted)
+        np.multiply(x_out[:-1], self._alpha, out=shifted)
         u[1:] += shifted
-        u[0] += alpha * self._r_out
+        u[0] += self._alpha_f * self._r_out
         if self.line is None:
             self.x += u  # τ = 0: applied in the step it is made
         else:
             self.x += self.line.applied  # eq4-5: x(m+1) = x(m) + u(m)
             self.line.push(u)
+
+    def _own(self, delivered: int) -> NDArray[np.float64]:
+        """−(ε k + α) for k = ``delivered``, as a 0-d array (made once for each k)."""
+        gains = self._own_gain
+        while len(gains) <= delivered:
+            gains.append(np.array(-(self._eps_f * len(gains) + self._alpha_f)))
+        return gains[delivered]
