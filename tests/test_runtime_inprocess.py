@@ -6,6 +6,8 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
@@ -121,6 +123,45 @@ def test_simulated_sensor_equals_the_reference_model_bit_for_bit(agent: int) -> 
         assert r == float(model.r[0])
         sensor.advance(m)
         model.advance(m, schedule.values(np.array([m])), noise)
+
+
+def _held_by_scan(have: np.ndarray) -> tuple[list[int], list[int]]:
+    """The newest run of consecutive held steps per agent, from the whole table."""
+    begin, end = [], []
+    for col in have.T:
+        idx = np.flatnonzero(col)
+        e = int(idx[-1]) + 1 if idx.size else 0
+        holes = np.flatnonzero(~col[:e])
+        begin.append(int(holes[-1]) + 1 if holes.size else 0)
+        end.append(e)
+    return begin, end
+
+
+_BLOCK = st.builds(
+    lambda a, b, k: (a, 50 * b, 50 * k), st.integers(0, 3), st.integers(0, 199), st.integers(1, 6)
+)
+_ANY = st.tuples(st.integers(0, 3), st.integers(0, 9000), st.integers(1, 300))
+
+
+@settings(max_examples=80, deadline=None)
+@given(batches=st.lists(st.one_of(_BLOCK, _ANY), min_size=1, max_size=40))
+@example(batches=[(1, 0, 100), (1, 200, 100), (1, 100, 100)])  # a fill joins two runs
+@example(batches=[(2, 0, 300), (2, 9000, 50), (2, 4400, 300), (2, 300, 4100), (2, 4700, 300)])
+def test_assembler_keeps_the_newest_held_run_as_a_scan_finds_it(batches) -> None:
+    """What the acks name, kept as batches come (holes, fills from below, copies, a batch
+    reaching over a hole and chunk edges of the backward search), equals a scan of the table."""
+    from dat_runtime.transport.base import LinkCounters
+
+    params = paper("algorithm.stages=1")
+    steps = 10_000
+    asm = TraceAssembler(params, steps)
+    for agent, step, k in batches:
+        k = min(k, steps - step)
+        rec = [telemetry.record(np.zeros(1), 1.0, 2.0)] * k
+        links = [(0, 0, 0)] * len(params.neighbours(agent))
+        assert asm.add(agent, step, telemetry.pack(rec, LinkCounters(), links)) >= 0
+        begin, end = asm.held()
+        assert (begin.tolist(), end.tolist()) == _held_by_scan(asm.have)
 
 
 def _counted_batch(step: int, received: int, lost: int, k: int = 10) -> np.ndarray:

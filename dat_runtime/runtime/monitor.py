@@ -76,6 +76,10 @@ class TraceAssembler:
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
+        # per agent, the newest run of consecutive steps held: [begin, end), kept as batches come
+        # (the monitor asks for it several times a second; a scan would grow with the run)
+        self._begin = np.zeros(params.n_agents, dtype=np.int64)
+        self._end = np.zeros(params.n_agents, dtype=np.int64)
         self.theory = theory.analyse(params)
         self._ratio_n = self.theory.ratio**params.stages
 
@@ -115,7 +119,27 @@ class TraceAssembler:
         self.have[idx, agent] = True
         counts = np.array([batch.counters[c] for c in telemetry.COUNTERS], dtype=np.int64)
         self._totals[agent].take(step, k, counts, np.asarray(batch.links, dtype=np.int64))
+        self._track(agent, step, step + k)
         return len(idx)
+
+    def _track(self, i: int, first: int, stop: int) -> None:
+        """Steps ``first`` … ``stop`` − 1 of agent i are held now: move its newest run."""
+        begin, end = int(self._begin[i]), int(self._end[i])
+        if stop > end:
+            if first > end:  # past a hole: the newest run starts here
+                begin = first
+            end = stop
+        if first < begin <= stop:  # it reaches the run from below: the run starts earlier
+            begin = first
+            have = self.have[:, i]
+            while begin > 0:  # and earlier still if steps below were held already
+                lo = max(0, begin - 4096)
+                holes = np.flatnonzero(~have[lo:begin])
+                if holes.size:
+                    begin = lo + int(holes[-1]) + 1
+                    break
+                begin = lo
+        self._begin[i], self._end[i] = begin, end
 
     @property
     def counters(self) -> NDArray[np.int64]:
@@ -137,17 +161,7 @@ class TraceAssembler:
         """Per agent, the newest run of consecutive steps held: (begin, end), steps begin …
         end − 1 (0, 0: none).  begin is 0 when it is held from step 0 on; a restarted agent's
         run starts after the gap its first process left (or earlier, when there is none)."""
-        n_agents = self.params.n_agents
-        begin, end = np.zeros(n_agents, dtype=np.int64), np.zeros(n_agents, dtype=np.int64)
-        for i in range(n_agents):
-            have = self.have[:, i]
-            idx = np.flatnonzero(have)
-            if not idx.size:
-                continue
-            end[i] = idx[-1] + 1
-            holes = np.flatnonzero(~have[: end[i]])
-            begin[i] = holes[-1] + 1 if holes.size else 0
-        return begin, end
+        return self._begin.copy(), self._end.copy()
 
     def complete_upto(self) -> int:
         """The newest step k such that every step ≤ k has telemetry from every agent."""
