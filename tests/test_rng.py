@@ -75,10 +75,6 @@ def test_scalar_draws_equal_the_vectorised_ones(seed: int, agent: int, step: int
     x, y = rng.normal_pair_int(int(key[0]), step)
     assert x == pytest.approx(a[0], rel=1e-15, abs=1e-15)
     assert y == pytest.approx(b[0], rel=1e-15, abs=1e-15)
-    thresh = [int(t) for t in drops.threshold(np.array([0.0, 0.3, 0.5, 0.99]))]
-    keys = [int(k) for k in key] * 2
-    expected = drops.delivered_at(np.array(keys, dtype=np.uint64), np.array(thresh), step)
-    assert drops.delivered_ints(keys, thresh, step) == expected.tolist()
 
 
 def test_step_table_rows_are_the_function_of_their_step() -> None:

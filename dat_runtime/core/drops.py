@@ -48,11 +48,8 @@ def delivered(keys: NDArray[np.uint64], drop_prob: ArrayLike, step: int) -> NDAr
     return delivered_at(keys, threshold(drop_prob), step)
 
 
-def delivered_at(keys: NDArray[np.uint64], thresh: NDArray[np.int64], step: int) -> NDArray:
-    """:func:`delivered` with the threshold precomputed by :func:`threshold`."""
+def delivered_at(keys: NDArray[np.uint64], thresh: NDArray[np.int64], step: ArrayLike) -> NDArray:
+    """:func:`delivered` with the threshold precomputed by :func:`threshold` (``step`` broadcasts
+    with ``keys``, e.g. a column of keys against a row of steps)."""
     return rng.bits53(keys, step) >= thresh
 
-
-def delivered_ints(keys: list[int], thresh: list[int], step: int) -> list[bool]:
-    """:func:`delivered_at` for a few links, in Python integers (exactly equal)."""
-    return [(rng.bits_int(k, step) >> 11) >= t for k, t in zip(keys, thresh, strict=True)]

@@ -117,8 +117,9 @@ def normal_pair(
 
 
 # -- one draw at a time, in Python integers -----------------------------------------------------
-# An agent process draws a handful of values per step; numpy's per-call overhead would dominate.
-# These are the same functions, bit for bit (integer arithmetic), and tests hold them equal.
+# For one row (the per-agent reference model): numpy's per-call overhead would dominate.  These
+# are the same functions, bit for bit (integer arithmetic), and tests hold them equal.  An agent
+# process takes its draws from a StepTable (below) instead: one vectorised call per chunk.
 
 _MASK = (1 << 64) - 1
 _G, _C1, _C2 = int(_GAMMA), int(_M1), int(_M2)
