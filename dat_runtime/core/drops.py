@@ -52,4 +52,3 @@ def delivered_at(keys: NDArray[np.uint64], thresh: NDArray[np.int64], step: Arra
     """:func:`delivered` with the threshold precomputed by :func:`threshold` (``step`` broadcasts
     with ``keys``, e.g. a column of keys against a row of steps)."""
     return rng.bits53(keys, step) >= thresh
-
