@@ -18,7 +18,10 @@ import pytest
 from dat_runtime import config
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime import journal as jr
+from dat_runtime.runtime import process, telemetry
+from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.sim import simulate
+from dat_runtime.transport import LinkCounters, codec, keys
 
 from .conftest import paper
 from .test_run import _no_children_left, _trace, cli
@@ -100,6 +103,75 @@ def test_default_telemetry_batch_follows_the_clock() -> None:
     assert config.telemetry_cache_batches(cfg) == 21  # the whole run in batches of 50
 
 
+def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
+    """A monitor that holds agent 0's newest steps but not its first ones (what zenoh-ext's
+    subscriber can leave after a resume) gets them with one query of the agent's cache; a hole
+    no cache can fill (agent 1 has none) is asked for a bounded number of times."""
+    import queue
+
+    import zenoh
+
+    from dat_runtime.transport.zenoh_transport import (
+        ZenohTransport,
+        free_tcp_ports,
+        loopback,
+        make_config,
+    )
+
+    params, run, steps, k = paper(), "refill", 100, 10
+
+    def batch(i: int, s: int) -> np.ndarray:  # agent i's steps s .. s+k-1, x^1 = the step
+        d = len(params.neighbours(i))
+        records = [telemetry.record(np.full(params.stages, s + m), 1.0, 2.0) for m in range(k)]
+        return telemetry.pack(records, LinkCounters(received=d * (s + k)), [(s + k, 0, 0)] * d)
+
+    (port,) = free_tcp_ports(1)
+    stamped = {"timestamping/enabled": True}  # as an agent process: tells what came from a cache
+    agent = ZenohTransport.open(
+        make_config(listen=[loopback(port)], options=stamped),
+        run=run,
+        agent=0,
+        neighbours=[],
+        n=params.stages,
+    )
+    session = None
+    try:
+        for s in range(0, steps, k):  # published before anyone subscribes: only in the cache
+            agent.publish_telemetry(s, batch(0, s))
+        session = zenoh.open(make_config(connect=[loopback(port)]))
+        end = time.monotonic() + 30
+        while not list(session.liveliness().get(keys.alive(run, 0), timeout=1.0)):
+            assert time.monotonic() < end, "the agent's token was not seen"
+        asm = TraceAssembler(params, steps)
+        for s in range(50, steps, k):  # the live part; steps 0-49 are the hole
+            assert asm.add(0, s, batch(0, s)) == k
+        assert asm.add(1, 90, batch(1, 90)) == k  # agent 1: steps 90-99 only, and no cache
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        refill = process._Refill(session, asm, run, inbox.put, after_s=0.1, every_s=0.2, tries=3)
+        tally, rid = process._Tally(), codec.run_id(run)
+        end = time.monotonic() + 30
+        while asm.held()[0][0] != 0 or refill.queries < 4:  # agent 0 once, agent 1 three times
+            assert time.monotonic() < end, (asm.held(), refill.queries)
+            refill.check(time.monotonic())
+            try:
+                sample = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            process._take_telemetry(asm, sample, rid, run, steps, time.time(), tally)
+        time.sleep(0.5)
+        refill.check(time.monotonic())
+        assert refill.queries == 4  # nothing more: agent 0 has no hole, agent 1 had its tries
+        begin, end_ = asm.held()
+        assert (begin[0], end_[0]) == (0, steps) and asm.have[:, 0].all()
+        assert tally.recovered == 50  # the 5 batches of the hole (the rest were duplicates)
+        np.testing.assert_array_equal(asm.stages[:, 0, 0], np.arange(steps))
+        assert (begin[1], end_[1]) == (90, steps)
+    finally:
+        if session is not None:
+            session.close()
+        agent.close()
+
+
 def _monitor_pid(out: Path) -> int | None:
     found = subprocess.run(
         ["pgrep", "-f", f"dat_runtime monitor {out}"], capture_output=True, text=True
@@ -120,12 +192,6 @@ def _check_against_the_simulator(out: Path, steps: int, seed: int) -> dict:
     return summary
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="quarantined: incomplete results once in a clean CI run after the fault-tolerance "
-    "merge (passed 9 of 9 times by hand since, and 5 of 5 beside two busy loops); the cause is "
-    "not found yet: a failure now prints the run's stderr, with the missing steps per agent",
-)
 def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     """``dat-runtime run``: SIGKILL the monitor once it has journaled part of the run; the
     launcher restarts it and the trace still has every step of every agent."""

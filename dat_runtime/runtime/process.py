@@ -22,6 +22,7 @@ from its own main loop: ``dat-runtime health`` then tells a stuck process from a
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -534,8 +535,9 @@ def monitor_main(
     ``resume``: a monitor restarted after a crash replays the journal it finds there, then
     recovers what it missed from the agents' telemetry caches (zenoh-ext advanced subscriber:
     the history of every agent it is connected to when it subscribes, for which it first waits
-    up to 5 s, and heartbeat-driven recovery of missed samples).  Without ``resume`` the journal
-    starts afresh.
+    up to 5 s, and heartbeat-driven recovery of missed samples); a hole in an agent's steps that
+    is still there after a second is asked for again from that agent's cache (:class:`_Refill`).
+    Without ``resume`` the journal starts afresh.
 
     ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
     streamed to it as they come in.  ``heartbeat``: write the heartbeat file there every
@@ -617,7 +619,8 @@ def monitor_main(
                 poll_alive()
             if len(alive) < params.n_agents:
                 # the history query reaches only these: an absent agent that still publishes is
-                # taken from its first live sample on (zenoh-ext starts a new source there)
+                # taken from its first live sample on (zenoh-ext starts a new source there), and
+                # its earlier steps come from _Refill
                 _say(
                     f"monitor: {len(alive)} of {params.n_agents} agents present when subscribing "
                     f"(agents {sorted(alive)})"
@@ -636,6 +639,7 @@ def monitor_main(
         )
         token = session.liveliness().declare_token(keys.monitor_alive(rt.run))
         acks = _Acks(session, journal, asm, rt.run, run_id)
+        refill = _Refill(session, asm, rt.run, inbox.put)
         if announce:
             _announce("READY")
 
@@ -676,6 +680,7 @@ def monitor_main(
                 elif now - last_data > idle_timeout_s:
                     break
                 acks.send(now)
+                refill.check(now)
                 if hb is not None:
                     hb.step(asm.complete_upto() + 1)
                 if now - last_report > 0.25:
@@ -733,6 +738,7 @@ def monitor_main(
                 "monitor_starts": tally.starts,
                 "records_from_journal": tally.from_journal,
                 "records_recovered": tally.recovered,
+                "cache_queries": refill.queries,
                 "telemetry_cache_batches": telemetry_cache_batches(cfg),
             },
         },
@@ -799,6 +805,76 @@ class _Acks:
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             self._sent[i] = (begin[i], held[i])
+
+
+class _Refill:
+    """Asks an agent's telemetry cache again for steps the monitor still misses below the newest
+    it holds from that agent (a hole, not a missing tail: heartbeats recover a tail).
+
+    zenoh-ext's advanced subscriber asks the caches when it is declared, then recovers only
+    samples after the first one it delivered from each source.  Checked with zenoh 1.10.2: when
+    an agent's live batch arrives just as that history query ends, the subscriber can deliver
+    from the live batch on and drop the history replies it did get, so a resumed monitor misses
+    the agent's steps from the end of its journal to that batch, for good.  A hole that is still
+    there after ``after_s`` is asked for with a plain ``get`` on the agent's cache
+    (:func:`keys.telemetry_cache`); the replies go where the subscriber's samples go.  At most
+    ``tries`` times per agent and hole, ``every_s`` apart: a hole the cache no longer holds (a
+    bounded cache, a restarted agent's gap) stays."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        asm: TraceAssembler,
+        run: str,
+        deliver: Any,
+        *,
+        after_s: float = 1.0,
+        every_s: float = 2.0,
+        tries: int = 3,
+        timeout_s: float = 10.0,
+    ) -> None:
+        self._session, self._asm, self._run, self._deliver = session, asm, run, deliver
+        self._after, self._every, self._tries, self._timeout = after_s, every_s, tries, timeout_s
+        self._seen: dict[int, tuple[int, float]] = {}  # agent -> (its newest run's begin, since)
+        self._asked: dict[tuple[int, int], tuple[int, float]] = {}  # (agent, begin) -> (n, when)
+        self._next = 0.0
+        self.queries = 0  # gets sent
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:  # a Zenoh thread: only queue it
+            self._deliver(reply.ok)
+
+    def check(self, now: float) -> None:
+        if now < self._next:
+            return
+        self._next = now + 0.25
+        begin, _ = self._asm.held()
+        for i, b in enumerate(int(b) for b in begin):
+            if b == 0:  # held from step 0 on, without a hole (or nothing yet)
+                self._seen.pop(i, None)
+                continue
+            seen, since = self._seen.setdefault(i, (b, now))
+            if seen != b:
+                self._seen[i] = (b, now)
+                continue
+            n, when = self._asked.get((i, b), (0, -math.inf))
+            if now - since < self._after or n >= self._tries or now - when < self._every:
+                continue
+            self._asked[(i, b)] = (n + 1, now)
+            self.queries += 1
+            gone = int((~self._asm.have[:b, i]).sum())
+            _say(
+                f"monitor: agent {i}: {gone} steps missing before step {b}, which it holds; "
+                f"asking its telemetry cache again ({n + 1} of {self._tries})"
+            )
+            self._session.get(
+                keys.telemetry_cache(self._run, i),
+                self._on_reply,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                accept_replies=zenoh.ReplyKeyExpr.ANY,
+                timeout=self._timeout,
+            )
 
 
 def _undeclare_all(*objs: Any) -> None:

@@ -25,6 +25,7 @@ __all__ = [
     "validate_run",
     "predicted",
     "telemetry",
+    "telemetry_cache",
     "measurement",
     "ack",
     "latest",
@@ -70,6 +71,13 @@ def predicted(run: str, agent: int) -> str:
 def telemetry(run: str, agent: int) -> str:
     """Key agent ``agent`` publishes telemetry on."""
     return _agent_key(run, agent, "telemetry")
+
+
+def telemetry_cache(run: str, agent: int) -> str:
+    """Key expression of agent ``agent``'s telemetry cache: the queryable its zenoh-ext advanced
+    publisher declares under ``<telemetry key>/@adv/``; a ``get`` on it (replies accepted on any
+    key) is answered with the cached batches, each on the telemetry key."""
+    return f"{telemetry(run, agent)}/@adv/**"
 
 
 def measurement(run: str, agent: int) -> str:
