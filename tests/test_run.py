@@ -185,7 +185,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
     proc = subprocess.Popen(
         [
             *(sys.executable, "-m", "dat_runtime", "run", "--steps", "1000000"),
-            *("--set", "runtime.telemetry_every=10", "--out", str(out)),
+            *("--out", str(out)),  # telemetry in the default batches (50 steps)
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -221,13 +221,15 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
     assert summary["interrupted"] is True and summary["complete"] is False
     recorded = summary["steps_recorded"]
     assert recorded > 0
-    # the agents flushed their telemetry as they stopped (the launcher's SIGTERM after the group's
-    # SIGINT no longer cuts the flush short): every agent is in every step but the last few (they
-    # stop at slightly different steps).  Known gap: an agent's last, partial batch is still lost
-    # now and then at a whole-group SIGINT (cause not found), hence batches of 10 steps here and
-    # the 50-step margin
+    # the agents sent their last, partial batch as they stopped, and the monitor kept it: every
+    # agent's steps are there without a hole up to the one it stopped at.  In lockstep an agent
+    # is at most one step ahead of each neighbour, so they stop within the graph's diameter
+    # (3 here) of each other, plus one for a step cut short after its record was taken
     x = _trace(out)["x"].reshape(recorded, 4)
-    assert np.isfinite(x[: max(recorded - 50, 1)]).all()
+    held = np.isfinite(x)
+    last = [int(np.flatnonzero(held[:, i])[-1]) + 1 for i in range(4)]
+    assert all(held[: last[i], i].all() for i in range(4)), last
+    assert max(last) == recorded and min(last) >= recorded - 4, last
 
 
 def _agents_running(out: Path) -> int:

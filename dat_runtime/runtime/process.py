@@ -85,6 +85,9 @@ def _ignored(signum: int, frame: Any) -> None:
     pass
 
 
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
 def ignore_signals() -> None:
     """From now on SIGTERM, SIGINT and SIGHUP are ignored (used while writing results).
 
@@ -92,8 +95,38 @@ def ignore_signals() -> None:
     handler has not run yet, would otherwise raise "OSError: Signal 15 ignored due to race
     condition" wherever the main thread is.
     """
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, _ignored)
+
+
+class _SignalsNoted:
+    """Inside ``with``, the first SIGTERM, SIGINT or SIGHUP is noted in ``name``, not raised
+    (the later ones are ignored, as after :func:`on_signals`' first); the code inside looks at
+    ``name`` where it has nothing half done.  Leaving without a signal puts the handlers back.
+
+    For the monitor's loop: a :class:`Stopped` raised wherever the main thread happened to be lost
+    the telemetry it had just taken off its queue.  At a Ctrl-C that was typically one agent's
+    last batch: the agents send it as the signal arrives, the monitor's main thread (the signal
+    went to one of Zenoh's threads) wakes with that batch from ``get``, and only then runs the
+    handler, before the batch is kept."""
+
+    def __init__(self) -> None:
+        self.name: str | None = None
+
+    def _note(self, signum: int, frame: Any) -> None:
+        ignore_signals()
+        self.name = signal.Signals(signum).name
+
+    def __enter__(self) -> _SignalsNoted:
+        self._old = {sig: signal.getsignal(sig) for sig in _STOP_SIGNALS}
+        for sig in _STOP_SIGNALS:
+            signal.signal(sig, self._note)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.name is None:
+            for sig, handler in self._old.items():
+                signal.signal(sig, handler)
 
 
 def on_signals(*, die_with_parent: bool = False) -> None:
@@ -112,7 +145,7 @@ def on_signals(*, die_with_parent: bool = False) -> None:
         ignore_signals()
         raise Stopped(signal.Signals(signum).name)
 
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, handler)
     if die_with_parent and sys.platform == "linux":
         import ctypes
@@ -627,8 +660,10 @@ def monitor_main(
                 )
         # queued by the subscriber's callback: the loop below sleeps until telemetry arrives (or
         # a housekeeping tick), it does not poll (a monitor waking every few ms slowed the agents
-        # it shares the cores with)
-        inbox: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        # it shares the cores with).  A Queue, not a SimpleQueue: with Python 3.11 a signal whose
+        # handler returns (as _SignalsNoted's does) during SimpleQueue.get(timeout) near its end
+        # makes it wait for the next put, forever once the agents are gone
+        inbox: queue.Queue[zenoh.Sample] = queue.Queue()
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             keys.all_telemetry(rt.run),
@@ -664,42 +699,47 @@ def monitor_main(
         last_data = time.monotonic() + (0.0 if seen else rt.ready_timeout_s)
         last_report = 0.0
         idle = False
+        # a signal stops the loop at its next turn: raised where it lands, it lost what take()
+        # had just taken off the queue (see _SignalsNoted)
+        signals = _SignalsNoted()
         try:
-            while not asm.done():
-                got = take(_TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
-                idle = not got
-                first = not seen
-                poll_alive()
-                now = time.monotonic()
-                if first and seen:
-                    last_data = now
-                if got:
-                    last_data = now
-                elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
-                    break  # every agent that was here is gone, and nothing more is arriving
-                elif now - last_data > idle_timeout_s:
-                    break
-                acks.send(now)
-                refill.check(now)
-                if hb is not None:
-                    hb.step(asm.complete_upto() + 1)
-                if now - last_report > 0.25:
-                    if progress is not None:
-                        progress(asm.live())
-                    if feed is not None:
-                        feed.update(asm.complete_upto() + 1)
-                    last_report = now
-            if asm.done():
-                # the agents wait for the receipt of their last steps: stay until they are gone
-                # (or a few seconds), repeating it
-                acks.send(time.monotonic(), force=True)
-                end = time.monotonic() + 5.0
-                while alive and time.monotonic() < end:
-                    time.sleep(0.01)
+            with signals:
+                while not asm.done() and signals.name is None:
+                    got = take(_TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
+                    idle = not got
+                    first = not seen
                     poll_alive()
-                    acks.send(time.monotonic())
-        except Stopped:
+                    now = time.monotonic()
+                    if first and seen:
+                        last_data = now
+                    if got:
+                        last_data = now
+                    elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
+                        break  # every agent that was here is gone, and nothing more is arriving
+                    elif now - last_data > idle_timeout_s:
+                        break
+                    acks.send(now)
+                    refill.check(now)
+                    if hb is not None:
+                        hb.step(asm.complete_upto() + 1)
+                    if now - last_report > 0.25:
+                        if progress is not None:
+                            progress(asm.live())
+                        if feed is not None:
+                            feed.update(asm.complete_upto() + 1)
+                        last_report = now
+                if asm.done() and signals.name is None:
+                    # the agents wait for the receipt of their last steps: stay until they are gone
+                    # (or a few seconds), repeating it
+                    acks.send(time.monotonic(), force=True)
+                    end = time.monotonic() + 5.0
+                    while alive and time.monotonic() < end and signals.name is None:
+                        time.sleep(0.01)
+                        poll_alive()
+                        acks.send(time.monotonic())
+        except Stopped:  # one that came just before the handlers were swapped
             stopped = True
+        stopped = stopped or signals.name is not None
         ignore_signals()  # from here on a Ctrl-C or the launcher's SIGTERM must not lose results
         if stopped:
             # the agents flush their last telemetry batch as they stop: keep draining a moment
