@@ -22,6 +22,7 @@ from its own main loop: ``dat-runtime health`` then tells a stuck process from a
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -93,6 +94,9 @@ def _ignored(signum: int, frame: Any) -> None:
     pass
 
 
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
 def ignore_signals() -> None:
     """From now on SIGTERM, SIGINT and SIGHUP are ignored (used while writing results).
 
@@ -100,8 +104,38 @@ def ignore_signals() -> None:
     handler has not run yet, would otherwise raise "OSError: Signal 15 ignored due to race
     condition" wherever the main thread is.
     """
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, _ignored)
+
+
+class _SignalsNoted:
+    """Inside ``with``, the first SIGTERM, SIGINT or SIGHUP is noted in ``name``, not raised
+    (the later ones are ignored, as after :func:`on_signals`' first); the code inside looks at
+    ``name`` where it has nothing half done.  Leaving without a signal puts the handlers back.
+
+    For the monitor's loop: a :class:`Stopped` raised wherever the main thread happened to be lost
+    the telemetry it had just taken off its queue.  At a Ctrl-C that was typically one agent's
+    last batch: the agents send it as the signal arrives, the monitor's main thread (the signal
+    went to one of Zenoh's threads) wakes with that batch from ``get``, and only then runs the
+    handler, before the batch is kept."""
+
+    def __init__(self) -> None:
+        self.name: str | None = None
+
+    def _note(self, signum: int, frame: Any) -> None:
+        ignore_signals()
+        self.name = signal.Signals(signum).name
+
+    def __enter__(self) -> _SignalsNoted:
+        self._old = {sig: signal.getsignal(sig) for sig in _STOP_SIGNALS}
+        for sig in _STOP_SIGNALS:
+            signal.signal(sig, self._note)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.name is None:
+            for sig, handler in self._old.items():
+                signal.signal(sig, handler)
 
 
 def on_signals(*, die_with_parent: bool = False) -> None:
@@ -120,7 +154,7 @@ def on_signals(*, die_with_parent: bool = False) -> None:
         ignore_signals()
         raise Stopped(signal.Signals(signum).name)
 
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, handler)
     if die_with_parent and sys.platform == "linux":
         import ctypes
@@ -543,8 +577,9 @@ def monitor_main(
     ``resume``: a monitor restarted after a crash replays the journal it finds there, then
     recovers what it missed from the agents' telemetry caches (zenoh-ext advanced subscriber:
     the history of every agent it is connected to when it subscribes, for which it first waits
-    up to 5 s, and heartbeat-driven recovery of missed samples).  Without ``resume`` the journal
-    starts afresh.
+    up to 5 s, and heartbeat-driven recovery of missed samples); a hole in an agent's steps that
+    is still there after a second is asked for again from that agent's cache (:class:`_Refill`).
+    Without ``resume`` the journal starts afresh.
 
     ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
     streamed to it as they come in.  ``heartbeat``: write the heartbeat file there every
@@ -626,15 +661,18 @@ def monitor_main(
                 poll_alive()
             if len(alive) < params.n_agents:
                 # the history query reaches only these: an absent agent that still publishes is
-                # taken from its first live sample on (zenoh-ext starts a new source there)
+                # taken from its first live sample on (zenoh-ext starts a new source there), and
+                # its earlier steps come from _Refill
                 _say(
                     f"monitor: {len(alive)} of {params.n_agents} agents present when subscribing "
                     f"(agents {sorted(alive)})"
                 )
         # queued by the subscriber's callback: the loop below sleeps until telemetry arrives (or
         # a housekeeping tick), it does not poll (a monitor waking every few ms slowed the agents
-        # it shares the cores with)
-        inbox: queue.SimpleQueue[zenoh.Sample] = queue.SimpleQueue()
+        # it shares the cores with).  A Queue, not a SimpleQueue: with Python 3.11 a signal whose
+        # handler returns (as _SignalsNoted's does) during SimpleQueue.get(timeout) near its end
+        # makes it wait for the next put, forever once the agents are gone
+        inbox: queue.Queue[zenoh.Sample] = queue.Queue()
         sub = zenoh.ext.declare_advanced_subscriber(
             session,
             keys.all_telemetry(rt.run),
@@ -645,6 +683,7 @@ def monitor_main(
         )
         token = session.liveliness().declare_token(keys.monitor_alive(rt.run))
         acks = _Acks(session, journal, asm, rt.run, run_id)
+        refill = _Refill(session, asm, rt.run, inbox.put)
         if announce:
             _announce("READY")
 
@@ -671,41 +710,47 @@ def monitor_main(
         last_data = time.monotonic() + (0.0 if seen else rt.ready_timeout_s)
         last_report = 0.0
         idle = False
+        # a signal stops the loop at its next turn: raised where it lands, it lost what take()
+        # had just taken off the queue (see _SignalsNoted)
+        signals = _SignalsNoted()
         try:
-            while not asm.done():
-                got = take(_TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
-                idle = not got
-                first = not seen
-                poll_alive()
-                now = time.monotonic()
-                if first and seen:
-                    last_data = now
-                if got:
-                    last_data = now
-                elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
-                    break  # every agent that was here is gone, and nothing more is arriving
-                elif now - last_data > idle_timeout_s:
-                    break
-                acks.send(now)
-                if hb is not None:
-                    hb.step(asm.complete_upto() + 1)
-                if now - last_report > 0.25:
-                    if progress is not None:
-                        progress(asm.live())
-                    if feed is not None:
-                        feed.update(asm.complete_upto() + 1)
-                    last_report = now
-            if asm.done():
-                # the agents wait for the receipt of their last steps: stay until they are gone
-                # (or a few seconds), repeating it
-                acks.send(time.monotonic(), force=True)
-                end = time.monotonic() + 5.0
-                while alive and time.monotonic() < end:
-                    time.sleep(0.01)
+            with signals:
+                while not asm.done() and signals.name is None:
+                    got = take(_TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
+                    idle = not got
+                    first = not seen
                     poll_alive()
-                    acks.send(time.monotonic())
-        except Stopped:
+                    now = time.monotonic()
+                    if first and seen:
+                        last_data = now
+                    if got:
+                        last_data = now
+                    elif seen and not alive and now - last_data > 3.0 and not cut_off(session):
+                        break  # every agent that was here is gone, and nothing more is arriving
+                    elif now - last_data > idle_timeout_s:
+                        break
+                    acks.send(now)
+                    refill.check(now)
+                    if hb is not None:
+                        hb.step(asm.complete_upto() + 1)
+                    if now - last_report > 0.25:
+                        if progress is not None:
+                            progress(asm.live())
+                        if feed is not None:
+                            feed.update(asm.complete_upto() + 1)
+                        last_report = now
+                if asm.done() and signals.name is None:
+                    # the agents wait for the receipt of their last steps: stay until they are gone
+                    # (or a few seconds), repeating it
+                    acks.send(time.monotonic(), force=True)
+                    end = time.monotonic() + 5.0
+                    while alive and time.monotonic() < end and signals.name is None:
+                        time.sleep(0.01)
+                        poll_alive()
+                        acks.send(time.monotonic())
+        except Stopped:  # one that came just before the handlers were swapped
             stopped = True
+        stopped = stopped or signals.name is not None
         ignore_signals()  # from here on a Ctrl-C or the launcher's SIGTERM must not lose results
         if stopped:
             # the agents flush their last telemetry batch as they stop: keep draining a moment
@@ -744,6 +789,7 @@ def monitor_main(
                 "monitor_starts": tally.starts,
                 "records_from_journal": tally.from_journal,
                 "records_recovered": tally.recovered,
+                "cache_queries": refill.queries,
                 "telemetry_cache_batches": telemetry_cache_batches(cfg),
             },
         },
@@ -810,6 +856,76 @@ class _Acks:
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             self._sent[i] = (begin[i], held[i])
+
+
+class _Refill:
+    """Asks an agent's telemetry cache again for steps the monitor still misses below the newest
+    it holds from that agent (a hole, not a missing tail: heartbeats recover a tail).
+
+    zenoh-ext's advanced subscriber asks the caches when it is declared, then recovers only
+    samples after the first one it delivered from each source.  Checked with zenoh 1.10.2: when
+    an agent's live batch arrives just as that history query ends, the subscriber can deliver
+    from the live batch on and drop the history replies it did get, so a resumed monitor misses
+    the agent's steps from the end of its journal to that batch, for good.  A hole that is still
+    there after ``after_s`` is asked for with a plain ``get`` on the agent's cache
+    (:func:`keys.telemetry_cache`); the replies go where the subscriber's samples go.  At most
+    ``tries`` times per agent and hole, ``every_s`` apart: a hole the cache no longer holds (a
+    bounded cache, a restarted agent's gap) stays."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        asm: TraceAssembler,
+        run: str,
+        deliver: Any,
+        *,
+        after_s: float = 1.0,
+        every_s: float = 2.0,
+        tries: int = 3,
+        timeout_s: float = 10.0,
+    ) -> None:
+        self._session, self._asm, self._run, self._deliver = session, asm, run, deliver
+        self._after, self._every, self._tries, self._timeout = after_s, every_s, tries, timeout_s
+        self._seen: dict[int, tuple[int, float]] = {}  # agent -> (its newest run's begin, since)
+        self._asked: dict[tuple[int, int], tuple[int, float]] = {}  # (agent, begin) -> (n, when)
+        self._next = 0.0
+        self.queries = 0  # gets sent
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:  # a Zenoh thread: only queue it
+            self._deliver(reply.ok)
+
+    def check(self, now: float) -> None:
+        if now < self._next:
+            return
+        self._next = now + 0.25
+        begin, _ = self._asm.held()
+        for i, b in enumerate(int(b) for b in begin):
+            if b == 0:  # held from step 0 on, without a hole (or nothing yet)
+                self._seen.pop(i, None)
+                continue
+            seen, since = self._seen.setdefault(i, (b, now))
+            if seen != b:
+                self._seen[i] = (b, now)
+                continue
+            n, when = self._asked.get((i, b), (0, -math.inf))
+            if now - since < self._after or n >= self._tries or now - when < self._every:
+                continue
+            self._asked[(i, b)] = (n + 1, now)
+            self.queries += 1
+            gone = int((~self._asm.have[:b, i]).sum())
+            _say(
+                f"monitor: agent {i}: {gone} steps missing before step {b}, which it holds; "
+                f"asking its telemetry cache again ({n + 1} of {self._tries})"
+            )
+            self._session.get(
+                keys.telemetry_cache(self._run, i),
+                self._on_reply,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                accept_replies=zenoh.ReplyKeyExpr.ANY,
+                timeout=self._timeout,
+            )
 
 
 def _undeclare_all(*objs: Any) -> None:
