@@ -133,10 +133,9 @@ def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) ->
     schedule = Schedule((Exponential(0.04, 0.98), Window(0.25, 3, 7)))
     cache = ScheduleCache(schedule, chunk=chunk)
     for start in (k0, k0 + 1, max(0, k0 - 3)):  # moving on, then back
-        window = cache.window(start, start + length)
-        np.testing.assert_array_equal(window, schedule.values(np.arange(start, start + length)))
+        window = cache.values(start, start + length)
+        assert window == schedule.values(np.arange(start, start + length)).tolist()
         assert cache.value(start) == float(schedule.values(np.array([start]))[0])
-        assert cache.values(start, start + length) == window.tolist()
 
 
 def test_link_counters_copy_total_and_dict() -> None:

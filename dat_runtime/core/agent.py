@@ -74,9 +74,7 @@ class AgentCore:
         # what an agent process spends its step on: buffers, and plain floats where they do
         self._kalman = mode.uses_kalman
         self._predictor = mode.uses_predictor and params.tau > 0
-        self._k_r, self._eps_f, self._alpha_f = (
-            float(c) for c in (params.k_r, params.eps, params.alpha)
-        )
+        self._k_r, self._alpha_f = float(params.k_r), float(params.alpha)
         # the array-side gains as 0-d arrays: numpy multiplies by them faster than by a Python float
         self._k_x, self._eps, self._alpha = (
             np.array(float(c)) for c in (params.k_x, params.eps, params.alpha)
@@ -150,5 +148,5 @@ class AgentCore:
         """−(ε k + α) for k = ``delivered``, as a 0-d array (made once for each k)."""
         gains = self._own_gain
         while len(gains) <= delivered:
-            gains.append(np.array(-(self._eps_f * len(gains) + self._alpha_f)))
+            gains.append(np.array(-(float(self._eps) * len(gains) + self._alpha_f)))
         return gains[delivered]

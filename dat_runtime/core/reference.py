@@ -68,47 +68,16 @@ class Schedule:
         return float(sum(term.total() for term in self.terms))
 
 
-class ScheduleCache:
-    """v(k) of one schedule for one agent's steps, computed a chunk of steps at a time (the same
-    values, elementwise, as :meth:`Schedule.values`; an agent needs a few per step, and numpy's
-    per-call cost would dominate)."""
+class ScheduleCache(rng.StepTable[float]):
+    """v(k) of one schedule for one agent's steps, a chunk of steps at a time (the same values,
+    elementwise, as :meth:`Schedule.values`; an agent needs a few per step, and numpy's per-call
+    cost would dominate)."""
 
     def __init__(self, schedule: Schedule, chunk: int = 4096) -> None:
-        self._schedule = schedule
-        self._chunk = chunk
-        self._k0 = 0
-        self._v = schedule.values(np.arange(chunk))
-        self._list: list[float] = self._v.tolist()
+        super().__init__(lambda steps: schedule.values(steps.astype(np.int64)).tolist(), chunk)
 
-    def _cover(self, k0: int, k1: int) -> bool:
-        """Move the chunk to start at ``k0`` if [k0, k1) is outside it; False if it cannot hold
-        that window."""
-        if self._k0 <= k0 and k1 <= self._k0 + self._chunk:
-            return True
-        if k1 - k0 > self._chunk:
-            return False
-        self._k0 = k0
-        self._v = self._schedule.values(np.arange(k0, k0 + self._chunk))
-        self._list = self._v.tolist()
-        return True
-
-    def window(self, k0: int, k1: int) -> NDArray[np.float64]:
-        """v(k) for k in [k0, k1) (a view when it lies in the current chunk)."""
-        if not self._cover(k0, k1):
-            return self._schedule.values(np.arange(k0, k1))
-        return self._v[k0 - self._k0 : k1 - self._k0]
-
-    def values(self, k0: int, k1: int) -> list[float]:
-        """:meth:`window` as a list of floats."""
-        if not self._cover(k0, k1):
-            return self._schedule.values(np.arange(k0, k1)).tolist()
-        return self._list[k0 - self._k0 : k1 - self._k0]
-
-    def value(self, k: int) -> float:
-        """v(k)."""
-        if not self._k0 <= k < self._k0 + self._chunk:
-            self._cover(k, k + 1)
-        return self._list[k - self._k0]
+    value = rng.StepTable.__getitem__  # v(k)
+    values = rng.StepTable.span  # v(k0) … v(k1 − 1), a list
 
 
 def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:
