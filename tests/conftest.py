@@ -32,15 +32,15 @@ def paper_params() -> Params:
     return paper()
 
 
-def stop(proc) -> None:
-    """Stop a process a test started, if it still runs: SIGTERM, then SIGKILL after 30 s."""
+def stop(proc, grace_s: float = 30.0) -> None:
+    """Stop a process a test started, if it still runs: SIGTERM, then SIGKILL after ``grace_s``."""
     import signal
     import subprocess
 
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
-            proc.wait(timeout=30)
+            proc.wait(timeout=grace_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

@@ -24,7 +24,7 @@ import pytest
 
 from dat_runtime.sim import simulate
 
-from .conftest import paper
+from .conftest import paper, stop
 
 pytestmark = pytest.mark.skipif(
     os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and iproute2"
@@ -119,13 +119,7 @@ def test_paper_example_across_six_hosts_equals_the_simulator(
         assert monitor.wait(timeout=60) == 0, monitor.stderr.read()
     finally:
         for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop(p, grace_s=10)
     t = pq.read_table(out / "trace.parquet")
     x = t.column("x").to_numpy().reshape(300, 4)
     sim = simulate(paper(), trials=1, steps=300, seed=12)
@@ -190,13 +184,7 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
         assert monitor.wait(timeout=120) == 0
     finally:
         for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop(p, grace_s=10)
     summary = json.loads((out / "summary.json").read_text())
     lost = summary["network"]["per_agent"]["lost"]
     print(f"outage: lost per agent {lost}, steps recorded {summary['steps_recorded']}")

@@ -23,7 +23,7 @@ from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.sim import simulate
 from dat_runtime.transport import LinkCounters, codec, keys
 
-from .conftest import paper
+from .conftest import paper, stop
 from .test_run import _no_children_left, _trace, cli
 
 DIGEST = jr.config_digest({"run": "test"})
@@ -299,13 +299,7 @@ def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *s
         assert restarted.wait(timeout=60) == 0, restarted.stderr.read()
     finally:
         for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop(p, grace_s=10)
         for t in readers:
             t.join(10)
     assert held_at_kill < (out / jr.NAME).stat().st_size

@@ -13,7 +13,7 @@ import pytest
 
 from dat_runtime.sim import simulate
 
-from .conftest import paper
+from .conftest import paper, stop
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -257,7 +257,6 @@ def test_router_starts_announces_and_stops_on_sigterm() -> None:
 
 def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
     """Agents and the monitor as Zenoh clients of a Python router: the trace equals the sim."""
-    import signal
 
     from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
@@ -287,12 +286,7 @@ def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
         assert mon.wait(timeout=60) == 0, mon.stderr.read()
     finally:
         for p in [*procs, router]:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop(p, grace_s=10)
     got = _trace(out)
     sim = simulate(paper(), trials=1, steps=120, seed=4)
     np.testing.assert_allclose(got["x"].reshape(120, 4), sim.x[:, 0], atol=1e-9, rtol=0)

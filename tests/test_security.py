@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import stat
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -58,13 +57,7 @@ def secured(tmp_path: Path) -> Iterator[tuple[security.Layout, str]]:
         yield layout, endpoint
         assert router.poll() is None, "the router died"
     finally:
-        if router.poll() is None:
-            router.send_signal(signal.SIGTERM)
-            try:
-                router.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                router.kill()
-                router.wait()
+        stop(router, grace_s=10)
 
 
 def _open(config_file: Path, *, retry: bool = False) -> zenoh.Session:
