@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dat_runtime.core.agent import AgentCore
+from dat_runtime.core.algorithm import predict_state
 from dat_runtime.core.delay import DelayLine
 from dat_runtime.core.params import Mode
 
@@ -112,8 +113,10 @@ def test_modes_publish_what_they_decide_from() -> None:
     for mode in Mode:
         agent = AgentCore(params, 0, mode)
         out = agent.predict(0, z=2.0)
-        if mode.uses_predictor:
-            np.testing.assert_allclose(out, agent.x_hat1 + agent.line.ahead_sum)
+        if mode.uses_predictor:  # x̂(τ|0) = x̂(1|0): nothing decided yet, eq4-2 with u(0) = 0
+            x0, x_hat0 = params.x0[0], params.x_hat0[0]
+            expected = predict_state(x_hat0, x0, np.zeros_like(x0), params.k_x)
+            np.testing.assert_allclose(out, expected, rtol=0, atol=1e-12)
         else:
             np.testing.assert_allclose(out, agent.x)
         assert agent.r_est == (0.0 if mode.uses_kalman else 2.0)

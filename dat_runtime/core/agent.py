@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
 from dat_runtime.core.delay import DelayLine
@@ -46,7 +47,6 @@ class AgentCore:
         self._v_cache = ScheduleCache(params.inputs[i])
         self._h = float(params.h[i])
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
-        self.x_hat1 = params.x_hat0[i].astype(np.float64).copy()  # x̂_i(m|m−1)
         self.r_pred1 = float(params.r_pred0[i])  # r̂_i(m|m−1)
         kf_class = {"filterpy": ScalarKalman, "numpy": NumpyScalarKalman}[kalman]
         self.kf = kf_class(
@@ -68,23 +68,32 @@ class AgentCore:
             )
         self.line = command  # decisions in flight to the plant: u(m) … u(m+τ−1)
         self.r_est = float("nan")  # the reference value decisions use at step m (r̂(m) or z/h)
-        self.x_out = self.x.copy()  # what was published at step m
-        self._r_out = float("nan")
         # the per-step path is a few dozen numpy calls on short arrays, and their fixed cost is
-        # what an agent process spends its step on: buffers, and plain floats where they do
+        # what an agent process spends its step on: buffers, views made once, and plain floats
         self._kalman = mode.uses_kalman
         self._predictor = mode.uses_predictor and params.tau > 0
         self._k_r, self._alpha_f = float(params.k_r), float(params.alpha)
-        # the array-side gains as 0-d arrays: numpy multiplies by them faster than by a Python float
-        self._k_x, self._eps, self._alpha = (
-            np.array(float(c)) for c in (params.k_x, params.eps, params.alpha)
+        self._eps_f = float(params.eps)
+        # eq4-2 tracks x̂(m+1|m); eq4-2 and eq4-5 add the same u(m) to x̂ and to x, so the
+        # predictor's error e(m) = x(m) − x̂(m|m−1) only decays, e(m+1) = (1 − k_x) e(m), and
+        # x̂(m+1|m) = x(m) + u(m) − e(m+1): two numpy calls fewer per step than eq4-2 as written
+        self._e = self.x - params.x_hat0[i].astype(np.float64)
+        self._decay = np.array(1.0 - float(params.k_x))
+        # what is published, with r̂(m+τ|m) in front: [x̂^0, x̂^1 … x̂^n] (x̂^0 := r̂, eq4-1), so
+        # that (x̂^{p−1}, x̂^p) for p = 1 … n are the two rows of one strided view of it
+        self._out = np.zeros(params.stages + 1)
+        self.x_out = self._out[1:]  # x̂_i(m+τ|m) as published at step m (overwritten next step)
+        step = self._out.strides[0]
+        self._pairs = as_strided(
+            self._out, shape=(2, params.stages), strides=(step, step), writeable=False
         )
-        self._own_gain: list[NDArray[np.float64]] = []  # −(ε k + α) for k delivered predictions
-        self._u, self._sum, self._tmp = (np.zeros(params.stages) for _ in range(3))
+        self._coef: list[NDArray[np.float64]] = []  # (α, −(ε k + α)) for k delivered predictions
+        self._u, self._acc = np.zeros(params.stages), np.zeros(params.stages)
 
     def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
         """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m).
 
+        The array returned is this agent's buffer, valid until the next ``predict``.
         ``z = None``: no measurement this step (an external sensor was silent); the Kalman filter
         only predicts, and the filter-less modes keep their last value.
         """
@@ -101,52 +110,45 @@ class AgentCore:
             v = self._v_cache.values(m, m + self._p.tau)  # v(m) … v(m+τ−1)
             r_pred1 = self.r_pred1
             self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v[0]
-            self._r_out = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
-            # eq4-2: x̂(m+1|m) = x̂(m|m−1) + k_x (x(m) − x̂(m|m−1)) + u(m)   (as predict_state)
-            x_hat1, gain = self.x_hat1, self._tmp
-            np.subtract(self.x, x_hat1, out=gain)
-            gain *= self._k_x
-            x_hat1 += gain
-            x_hat1 += self.line.applied
-            self.x_out = x_hat1 + self.line.ahead_sum  # eq4-3: x̂(m+τ|m)
+            self._out[0] = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
+            # eq4-2 and eq4-3: x̂(m+τ|m) = x̂(m+1|m) + Σ_{l=1}^{τ−1} u(m+l)
+            #                            = x(m) − e(m+1) + Σ_{l=0}^{τ−1} u(m+l)
+            e, x_out = self._e, self.x_out
+            e *= self._decay
+            np.add(self.x, self.line.pending_sum, out=x_out)
+            x_out -= e
         else:
-            self._r_out = self.r_est
-            self.x_out = self.x.copy()
+            self._out[0] = self.r_est
+            np.copyto(self.x_out, self.x)
         return self.x_out
 
     def decide_and_apply(self, m: int, inbox: Mapping[int, NDArray[np.float64] | None]) -> None:
         """Step m, second half: decide u(m+τ) from the delivered predictions, apply u(m).
 
         eq4-1 as :func:`~dat_runtime.core.algorithm.decide`, regrouped for one agent:
-        u = ε Σ_j θ_ij x̂_j − (ε Σ_j θ_ij + α) x̂_i + α (r̂, x̂_i^1, …, x̂_i^{n−1}).
+        u^p = α x̂_i^{p−1} − (ε Σ_j θ_ij + α) x̂_i^p + ε Σ_j θ_ij x̂_j^p  (x̂_i^0 := r̂_i).
         """
-        x_out, u, acc = self.x_out, self._u, self._sum
-        delivered = 0
-        for j in sorted(inbox):
-            x_j = inbox[j]
-            if x_j is not None:  # θ_ij(m) = 1
-                if delivered:
-                    acc += x_j
-                else:
-                    np.copyto(acc, x_j)
-                delivered += 1
-        np.multiply(x_out, self._own(delivered), out=u)
+        delivered = [inbox[j] for j in sorted(inbox) if inbox[j] is not None]  # θ_ij(m) = 1
+        u, acc = self._u, self._acc
+        np.dot(self._coefficients(len(delivered)), self._pairs, out=u)
         if delivered:
-            acc *= self._eps
+            if len(delivered) == 1:
+                np.multiply(delivered[0], self._eps_f, out=acc)
+            else:
+                np.add(delivered[0], delivered[1], out=acc)
+                for x_j in delivered[2:]:
+                    acc += x_j
+                acc *= self._eps_f
             u += acc
-        shifted = self._tmp[1:]
-        np.multiply(x_out[:-1], self._alpha, out=shifted)
-        u[1:] += shifted
-        u[0] += self._alpha_f * self._r_out
         if self.line is None:
             self.x += u  # τ = 0: applied in the step it is made
         else:
             self.x += self.line.applied  # eq4-5: x(m+1) = x(m) + u(m)
             self.line.push(u)
 
-    def _own(self, delivered: int) -> NDArray[np.float64]:
-        """−(ε k + α) for k = ``delivered``, as a 0-d array (made once for each k)."""
-        gains = self._own_gain
-        while len(gains) <= delivered:
-            gains.append(np.array(-(float(self._eps) * len(gains) + self._alpha_f)))
-        return gains[delivered]
+    def _coefficients(self, delivered: int) -> NDArray[np.float64]:
+        """(α, −(ε k + α)) for k = ``delivered``: the weights of x̂_i^{p−1} and x̂_i^p in eq4-1."""
+        coef = self._coef
+        while len(coef) <= delivered:
+            coef.append(np.array([self._alpha_f, -(self._eps_f * len(coef) + self._alpha_f)]))
+        return coef[delivered]
