@@ -106,6 +106,46 @@ def test_assembler_rejects_what_does_not_fit_and_keeps_first_copies() -> None:
     assert asm.complete_upto() == -1 and asm.missing() == 20 * 4 - 8
 
 
+@given(
+    stages=st.integers(1, 5),
+    batches=st.lists(st.integers(0, 6), min_size=1, max_size=4),
+    kept=st.integers(0, 6),
+)
+def test_recorder_packs_what_pack_packs_batch_after_batch(
+    stages: int, batches: list[int], kept: int
+) -> None:
+    """The agent's reused batch buffer gives the payloads of :func:`telemetry.pack`, and a batch
+    cut short keeps its first records."""
+    from dat_runtime.transport.base import LinkCounters
+
+    capacity, step = 6, 0
+    rec = telemetry.Recorder(stages, capacity)
+    counters, links = LinkCounters(received=7, lost=1, late=2), [(5, 1, 1), (4, 2, 0)]
+    for size in batches:
+        rec.start(step)
+        records = []
+        for m in range(step, step + size):
+            x, r, r_hat = np.arange(stages) + 0.5 * m, float(m), -float(m)
+            rec.add(x, r, r_hat)
+            records.append(telemetry.record(x, r, r_hat))
+        assert rec.first == step and len(rec) == size
+        if size:
+            np.testing.assert_array_equal(
+                rec.pack(counters, links), telemetry.pack(records, counters, links)
+            )
+        step += size
+    rec.keep(kept)
+    assert len(rec) == min(kept, batches[-1])
+    if len(rec):
+        np.testing.assert_array_equal(
+            rec.pack(counters, links), telemetry.pack(records[:kept], counters, links)
+        )
+    with pytest.raises(IndexError):  # a full batch takes no more
+        rec.start(0)
+        for _ in range(capacity + 1):
+            rec.add(np.zeros(stages), 0.0, 0.0)
+
+
 @pytest.mark.parametrize("agent", [0, 3])
 def test_simulated_sensor_equals_the_reference_model_bit_for_bit(agent: int) -> None:
     """The agent's scalar sensor draws and steps exactly as the simulator's ReferenceModel row."""

@@ -6,9 +6,14 @@
         z, r = sensor.read(m)
         outgoing = core.predict(m, z)                    # eq4-4, eq4-2, eq4-3
         transport.publish(m, outgoing)
+        ... record x(m), r(m), r̂(m); every K steps: transport.publish_telemetry(first step, ...)
         inbox = transport.collect(m, clock.deadline(m))  # delivered, dropped or lost, per neighbour
         core.decide_and_apply(m, inbox)                  # eq4-1, eq4-5
-        ... every K steps: transport.publish_telemetry(first step, records + counters)
+
+In lockstep the step rate is set by the path from a neighbour's step-m message to this agent's
+step-(m+1) message: collect, decide, read, predict, publish.  Everything else (the telemetry
+record, its batches, the counters, the heartbeat) is done after ``publish``, while the
+neighbours' messages are on their way, so that path carries only the algorithm.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from dat_runtime.runtime import telemetry
 from dat_runtime.runtime.clock import Clock
 from dat_runtime.runtime.health import Heartbeat
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
-from dat_runtime.transport.base import LinkCounters, Transport, total
+from dat_runtime.transport.base import Inbox, LinkCounters, Transport, total
 
 __all__ = ["AgentResult", "run_agent"]
 
@@ -63,13 +68,21 @@ def run_agent(
     rss_warm = float("nan")
     t_warm = time.perf_counter()
     cpu_warm = time.thread_time()
-    batch: list = []
-    first = start
+    batch = telemetry.Recorder(len(core.x), telemetry_every)
+    batch.start(start)
     delivered = dict.fromkeys(transport.neighbours, 0)  # predictions the algorithm used, per j
 
-    def links() -> list[tuple[int, int, int]]:
+    def send() -> None:
         c = transport.counters()
-        return [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
+        links = [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
+        transport.publish_telemetry(batch.first, batch.pack(total(c), links))
+
+    inbox: Inbox = {}  # the last step's, counted once the next prediction is out
+
+    def count(inbox: Inbox) -> None:
+        for j, x_j in inbox.items():
+            if x_j is not None:
+                delivered[j] += 1
 
     try:
         for m in clock.steps(steps, start):
@@ -82,26 +95,24 @@ def run_agent(
             z, r = sensor.read(m)
             outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
             transport.publish(m, outgoing)
+            # the neighbours' step-m messages are on their way: the bookkeeping is done now
+            count(inbox)
+            inbox = {}
+            if heartbeat is not None:
+                heartbeat.step(done)
+            if len(batch) == telemetry_every:  # steps first … m − 1, counters up to m − 1
+                send()
+                batch.start(m)
+            batch.add(core.x, r, core.r_est)  # x(m): u(m) is not applied yet
             inbox = transport.collect(m, clock.deadline(m))
-            for j, x_j in inbox.items():
-                if x_j is not None:
-                    delivered[j] += 1
-            batch.append(telemetry.record(core.x, r, core.r_est))  # x(m) before u(m) is applied
             core.decide_and_apply(m, inbox)  # eq4-1, eq4-5
             sensor.advance(m)
             done = m + 1
-            if heartbeat is not None:
-                heartbeat.step(done)
-            if len(batch) == telemetry_every:
-                transport.publish_telemetry(
-                    first, telemetry.pack(batch, total(transport.counters()), links())
-                )
-                batch, first = [], done
     finally:
-        if batch:
-            transport.publish_telemetry(
-                first, telemetry.pack(batch, total(transport.counters()), links())
-            )
+        count(inbox)
+        batch.keep(done - batch.first)  # a step interrupted before its decision is not reported
+        if len(batch):
+            send()
     elapsed = time.perf_counter() - t_warm
     timed = done - warmup
     rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")

@@ -23,11 +23,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from dat_runtime.transport.base import LinkCounters
 
-__all__ = ["COUNTERS", "LINK_COUNTERS", "record_size", "record", "pack", "Batch", "unpack"]
+__all__ = [
+    "COUNTERS",
+    "LINK_COUNTERS",
+    "record_size",
+    "record",
+    "pack",
+    "Recorder",
+    "Batch",
+    "unpack",
+]
 
 COUNTERS = ("received", "injected_drops", "lost", "late", "invalid")
 LINK_COUNTERS = ("delivered", "injected_drops", "lost")
@@ -53,8 +62,50 @@ def pack(
 ) -> NDArray[np.float64]:
     """A payload: the records, the summed counters, then (delivered, injected, lost) per neighbour
     in increasing neighbour id order."""
-    tail = [float(getattr(counters, c)) for c in COUNTERS]
-    return np.concatenate([*records, tail, np.asarray(links, dtype=np.float64).ravel()])
+    return np.concatenate([*records, *_tail(counters, links)])
+
+
+def _tail(counters: LinkCounters, links: list[tuple[int, int, int]]) -> list[ArrayLike]:
+    return [
+        [float(getattr(counters, c)) for c in COUNTERS],
+        np.asarray(links, dtype=np.float64).ravel(),
+    ]
+
+
+class Recorder:
+    """The batch an agent is filling: one record per step in a buffer made once (one numpy call
+    per step instead of a new array), packed like :func:`pack` when the batch is sent."""
+
+    def __init__(self, stages: int, capacity: int) -> None:
+        self._rows = np.empty((capacity, record_size(stages)))
+        self._x = self._rows[:, :stages]
+        self._refs: list[tuple[float, float]] = []  # (r, r̂) of each record
+        self.first = 0  # the step of the first record
+
+    def __len__(self) -> int:
+        return len(self._refs)
+
+    def add(self, x: NDArray[np.float64], r: float, r_hat: float) -> None:
+        """Append the record of step ``first + len(self)``; raises IndexError when full."""
+        self._x[len(self._refs)] = x
+        self._refs.append((r, r_hat))
+
+    def pack(
+        self, counters: LinkCounters, links: list[tuple[int, int, int]] = ()
+    ) -> NDArray[np.float64]:
+        """The payload of the records held (a new array: the buffer is reused)."""
+        rows = self._rows[: len(self._refs)]
+        rows[:, -2:] = self._refs
+        return np.concatenate([rows.ravel(), *_tail(counters, links)])
+
+    def start(self, first: int) -> None:
+        """Empty the batch; its next record is step ``first``'s."""
+        self._refs.clear()
+        self.first = first
+
+    def keep(self, count: int) -> None:
+        """Drop all but the first ``count`` records."""
+        del self._refs[max(count, 0) :]
 
 
 @dataclass(frozen=True)
