@@ -425,9 +425,7 @@ def agent_main(
     )
     if hb is not None:
         hb.waiting(rt.ready_timeout_s, "the Zenoh session")
-    # timestamps on every sample: a restarted monitor tells what it recovered from the cache
-    options = {"timestamping/enabled": True}
-    session = open_session(net, rt.lease_ms, rt.ready_timeout_s, options, f"agent {agent_id}")
+    session = open_session(net, rt.lease_ms, rt.ready_timeout_s, None, f"agent {agent_id}")
     try:
         transport = ZenohTransport(
             session,

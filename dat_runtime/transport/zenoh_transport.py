@@ -504,9 +504,15 @@ class ZenohTransport:
         self._pub.put(payload)
 
     def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
-        """Publish a telemetry vector (any length) for the monitor."""
+        """Publish a telemetry vector (any length) for the monitor, with a timestamp (a restarted
+        monitor tells by it what it recovered from the cache).
+
+        Only telemetry is stamped: ``timestamping/enabled`` would stamp every prediction too, a
+        cost on every step (the advanced publisher needs neither: it numbers its samples).
+        """
         self._tel_pub.put(
-            codec.encode(codec.Kind.TELEMETRY, self._run_id, self._agent, step, self._n, values)
+            codec.encode(codec.Kind.TELEMETRY, self._run_id, self._agent, step, self._n, values),
+            timestamp=self._session.new_timestamp(),
         )
 
     def collect(self, step: int, deadline: float | None = None) -> Inbox:
