@@ -8,11 +8,13 @@ on the same path graph, the same payload size, no algorithm) is measured first, 
 ``dat-runtime run`` of the paper's algorithm on a path graph of N agents.  Each agent reports its
 steady step rate (after a warm-up), its main thread's CPU time per step and its memory when it
 ends; the run's rate is the slowest agent's, as in the bare exchange.  Each case is measured in
-``--repeat`` interleaved rounds (default 3) and the medians are printed, with their range: on a
+``--repeat`` interleaved rounds (default 5) and the medians are printed, with their range: on a
 small machine one lockstep rate varies by ±25% from run to run.  Printed for the two Kalman
 filters an agent can run (numpy, the default, and filterpy, which loads SciPy): the rate, its
 ratio to the bare exchange (target ≥ 0.6), the CPU time per step and the memory per agent
-process (target ≤ 60 MB resident).
+process (target ≤ 60 MB resident).  Under the table, each case's ratios round by round (each
+run over the bare exchange of its own round, measured just before it) and their median: a slow
+or fast spell of the machine moves both rates of a round, so these spread less than the rates.
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a fifth of the steps, one repeat")
     ap.add_argument(
-        "--repeat", type=int, default=3, help="rounds of bare, numpy and filterpy per case"
+        "--repeat", type=int, default=5, help="rounds of bare, numpy and filterpy per case"
     )
     args = ap.parse_args()
     repeat = 1 if args.quick else max(1, args.repeat)
@@ -118,6 +120,10 @@ def main() -> None:
             ranges |= {k: [r[0] for r in v] for k, v in runs.items()}
             spread = [f"{k} {min(v):.0f}–{max(v):.0f}" for k, v in ranges.items()]
             print(f"{'':13}range: " + ", ".join(spread), flush=True)
+            for kalman, rows in runs.items():
+                paired = [r[0] / b.steps_per_s for r, b in zip(rows, bare, strict=True)]
+                listed = " ".join(f"{x:.2f}" for x in paired)
+                print(f"{'':13}{kalman} by round: {listed} (median {med(paired):.2f}×)", flush=True)
 
 
 if __name__ == "__main__":
