@@ -43,7 +43,6 @@ class AgentCore:
         i = agent_id
         self.id = i
         self.mode = mode
-        self._p = params
         self._v_cache = ScheduleCache(params.inputs[i])
         self._h = float(params.h[i])
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
@@ -79,6 +78,8 @@ class AgentCore:
         # x̂(m+1|m) = x(m) + u(m) − e(m+1): two numpy calls fewer per step than eq4-2 as written
         self._e = self.x - params.x_hat0[i].astype(np.float64)
         self._decay = np.array(1.0 - float(params.k_x))
+        self._tau = params.tau
+        self._pending = command.pending_sum if command is not None else None  # kept in place
         # what is published, with r̂(m+τ|m) in front: [x̂^0, x̂^1 … x̂^n] (x̂^0 := r̂, eq4-1), so
         # that (x̂^{p−1}, x̂^p) for p = 1 … n are the two rows of one strided view of it
         self._out = np.zeros(params.stages + 1)
@@ -107,7 +108,7 @@ class AgentCore:
         else:
             self.r_est = self.kf.r_hat  # r̂(0): the configured initial estimate
         if self._predictor:
-            v = self._v_cache.values(m, m + self._p.tau)  # v(m) … v(m+τ−1)
+            v = self._v_cache.values(m, m + self._tau)  # v(m) … v(m+τ−1)
             r_pred1 = self.r_pred1
             self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v[0]
             self._out[0] = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
@@ -115,7 +116,7 @@ class AgentCore:
             #                            = x(m) − e(m+1) + Σ_{l=0}^{τ−1} u(m+l)
             e, x_out = self._e, self.x_out
             e *= self._decay
-            np.add(self.x, self.line.pending_sum, out=x_out)
+            np.add(self.x, self._pending, out=x_out)
             x_out -= e
         else:
             self._out[0] = self.r_est

@@ -36,7 +36,8 @@ class DelayLine:
 
     @property
     def pending_sum(self) -> NDArray[np.float64]:
-        """Σ_{l=0}^{τ-1} u(m+l), every decision in flight (a view; do not modify)."""
+        """Σ_{l=0}^{τ-1} u(m+l), every decision in flight (one array, updated in place by
+        :meth:`push`; do not modify)."""
         return self._sum
 
     @property

@@ -77,13 +77,17 @@ def run_agent(
         links = [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
         transport.publish_telemetry(batch.first, batch.pack(total(c), links))
 
-    inbox: Inbox = {}  # the last step's, counted once the next prediction is out
-
     def count(inbox: Inbox) -> None:
         for j, x_j in inbox.items():
             if x_j is not None:
                 delivered[j] += 1
 
+    # bound once: the loop body is the agent's whole step, and lookups are a part of its cost
+    read, predict, advance = sensor.read, core.predict, sensor.advance
+    publish, collect, decide = transport.publish, transport.collect, core.decide_and_apply
+    deadline, add = clock.deadline, batch.add
+    beat = heartbeat.step if heartbeat is not None else None
+    inbox: Inbox = {}  # the last step's, counted once the next prediction is out
     try:
         for m in clock.steps(steps, start):
             if stop is not None and stop.is_set():
@@ -92,21 +96,20 @@ def run_agent(
                 t_warm = time.perf_counter()
                 cpu_warm = time.thread_time()
                 rss_warm = rss_mb()
-            z, r = sensor.read(m)
-            outgoing = core.predict(m, z)  # eq4-4, eq4-2, eq4-3
-            transport.publish(m, outgoing)
+            z, r = read(m)
+            publish(m, predict(m, z))  # eq4-4, eq4-2, eq4-3
             # the neighbours' step-m messages are on their way: the bookkeeping is done now
             count(inbox)
             inbox = {}
-            if heartbeat is not None:
-                heartbeat.step(done)
+            if beat is not None:
+                beat(done)
             if len(batch) == telemetry_every:  # steps first … m − 1, counters up to m − 1
                 send()
                 batch.start(m)
-            batch.add(core.x, r, core.r_est)  # x(m): u(m) is not applied yet
-            inbox = transport.collect(m, clock.deadline(m))
-            core.decide_and_apply(m, inbox)  # eq4-1, eq4-5
-            sensor.advance(m)
+            add(core.x, r, core.r_est)  # x(m): u(m) is not applied yet
+            inbox = collect(m, deadline(m))
+            decide(m, inbox)  # eq4-1, eq4-5
+            advance(m)
             done = m + 1
     finally:
         count(inbox)
