@@ -20,13 +20,20 @@ def test_delay_line_applies_each_decision_exactly_tau_steps_later(
     tau: int, pushes: list[float]
 ) -> None:
     line = DelayLine(tau, ())
+    ring = DelayLine(tau, (), keep_sum=False)  # the same delays, without the sums
     applied = []
     for u in pushes:
         applied.append(float(line.applied))
+        assert float(ring.applied) == applied[-1]
         # the look-ahead sum is the sum of the pending decisions after the applied one
         assert float(line.ahead_sum) == pytest.approx(float(line.pending()[1:].sum()), abs=1e-9)
+        assert float(line.pending_sum) == pytest.approx(float(line.pending().sum()), abs=1e-9)
         line.push(np.float64(u))
+        ring.push(np.float64(u))
     assert applied == [0.0] * min(tau, len(pushes)) + pushes[: max(len(pushes) - tau, 0)]
+    np.testing.assert_array_equal(ring.pending(), line.pending())
+    with pytest.raises(AttributeError, match="keeps no sum"):
+        ring.pending_sum  # noqa: B018
 
 
 def _scripted_run(params, steps, inbox_for):

@@ -56,7 +56,7 @@ class AgentCore:
             float(params.psi[i]),
         )
         if command is None and params.tau > 0:
-            command = DelayLine(params.tau, (params.stages,))
+            command = DelayLine(params.tau, (params.stages,), keep_sum=False)
         elif command is not None and (command.tau, command.applied.shape) != (
             params.tau,
             (params.stages,),
@@ -73,13 +73,17 @@ class AgentCore:
         self._predictor = mode.uses_predictor and params.tau > 0
         self._k_r, self._alpha_f = float(params.k_r), float(params.alpha)
         self._eps_f = float(params.eps)
+        self._eps = np.array(self._eps_f)  # numpy multiplies by a 0-d array faster than by a float
         # eq4-2 tracks x̂(m+1|m); eq4-2 and eq4-5 add the same u(m) to x̂ and to x, so the
         # predictor's error e(m) = x(m) − x̂(m|m−1) only decays, e(m+1) = (1 − k_x) e(m), and
-        # x̂(m+1|m) = x(m) + u(m) − e(m+1): two numpy calls fewer per step than eq4-2 as written
+        # x̂(m+τ|m) = x̂(m+1|m) + Σ_{l=1}^{τ−1} u(m+l) = s(m) − e(m+1), where
+        # s(m) = x(m) + Σ_{l=0}^{τ−1} u(m+l) is the plant with every decision in flight:
+        # s(m+1) = s(m) + u(m+τ).  Three numpy calls per step where eq4-2 and eq4-3 as written,
+        # with the delay line's sums, take eight.
         self._e = self.x - params.x_hat0[i].astype(np.float64)
         self._decay = np.array(1.0 - float(params.k_x))
+        self._s = self.x + command.pending().sum(axis=0) if self._predictor else None
         self._tau = params.tau
-        self._pending = command.pending_sum if command is not None else None  # kept in place
         # what is published, with r̂(m+τ|m) in front: [x̂^0, x̂^1 … x̂^n] (x̂^0 := r̂, eq4-1), so
         # that (x̂^{p−1}, x̂^p) for p = 1 … n are the two rows of one strided view of it
         self._out = np.zeros(params.stages + 1)
@@ -113,11 +117,10 @@ class AgentCore:
             self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v[0]
             self._out[0] = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
             # eq4-2 and eq4-3: x̂(m+τ|m) = x̂(m+1|m) + Σ_{l=1}^{τ−1} u(m+l)
-            #                            = x(m) − e(m+1) + Σ_{l=0}^{τ−1} u(m+l)
-            e, x_out = self._e, self.x_out
+            #                            = s(m) − e(m+1)
+            e = self._e
             e *= self._decay
-            np.add(self.x, self._pending, out=x_out)
-            x_out -= e
+            np.subtract(self._s, e, out=self.x_out)
         else:
             self._out[0] = self.r_est
             np.copyto(self.x_out, self.x)
@@ -134,18 +137,20 @@ class AgentCore:
         np.dot(self._coefficients(len(delivered)), self._pairs, out=u)
         if delivered:
             if len(delivered) == 1:
-                np.multiply(delivered[0], self._eps_f, out=acc)
+                np.multiply(delivered[0], self._eps, out=acc)
             else:
                 np.add(delivered[0], delivered[1], out=acc)
                 for x_j in delivered[2:]:
                     acc += x_j
-                acc *= self._eps_f
+                acc *= self._eps
             u += acc
         if self.line is None:
             self.x += u  # τ = 0: applied in the step it is made
         else:
             self.x += self.line.applied  # eq4-5: x(m+1) = x(m) + u(m)
             self.line.push(u)
+            if self._s is not None:
+                self._s += u  # s(m+1) = s(m) + u(m+τ)
 
     def _coefficients(self, delivered: int) -> NDArray[np.float64]:
         """(α, −(ε k + α)) for k = ``delivered``: the weights of x̂_i^{p−1} and x̂_i^p in eq4-1."""

@@ -16,9 +16,13 @@ __all__ = ["DelayLine"]
 
 
 class DelayLine:
-    """Ring buffer of the τ pending decisions, with their sum kept incrementally."""
+    """Ring buffer of the τ pending decisions, with their sum kept incrementally.
 
-    def __init__(self, tau: int, shape: tuple[int, ...]) -> None:
+    ``keep_sum=False``: the ring buffer alone (``pending_sum`` and ``ahead_sum`` are not
+    available), for a user that keeps the sums it needs itself.
+    """
+
+    def __init__(self, tau: int, shape: tuple[int, ...], *, keep_sum: bool = True) -> None:
         if tau < 1:
             raise ValueError("a delay line needs tau >= 1")
         self.tau = tau
@@ -27,7 +31,7 @@ class DelayLine:
         self._slots = [self._buf[k, ...] for k in range(tau)]
         self._head = 0  # slot of u(m)
         # Σ_{l=0}^{τ-1} u(m+l): u(m), applied now, and what eq4-3 adds on top of x̂(m+1|m)
-        self._sum = np.zeros(shape)
+        self._sum = np.zeros(shape) if keep_sum else None
 
     @property
     def applied(self) -> NDArray[np.float64]:
@@ -38,12 +42,14 @@ class DelayLine:
     def pending_sum(self) -> NDArray[np.float64]:
         """Σ_{l=0}^{τ-1} u(m+l), every decision in flight (one array, updated in place by
         :meth:`push`; do not modify)."""
+        if self._sum is None:
+            raise AttributeError("this delay line keeps no sum (keep_sum=False)")
         return self._sum
 
     @property
     def ahead_sum(self) -> NDArray[np.float64]:
         """Σ_{l=1}^{τ-1} u(m+l): the pending decisions after the applied one (a new array)."""
-        return self._sum - self.applied
+        return self.pending_sum - self.applied
 
     def pending(self) -> NDArray[np.float64]:
         """u(m), …, u(m+τ−1) in step order (a copy), shape (τ, *shape)."""
@@ -53,7 +59,8 @@ class DelayLine:
         """Store u(m+τ) in the slot of the applied u(m) and advance to step m+1."""
         slot = self._slots[self._head]
         self._head = (self._head + 1) % self.tau
-        # the window moves from {m..m+τ-1} to {m+1..m+τ}  (τ = 1: the sum is u(m+1) exactly)
-        self._sum -= slot
-        self._sum += u_new
+        if self._sum is not None:
+            # the window moves from {m..m+τ-1} to {m+1..m+τ}  (τ = 1: the sum is u(m+1) exactly)
+            self._sum -= slot
+            self._sum += u_new
         np.copyto(slot, u_new)

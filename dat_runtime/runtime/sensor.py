@@ -36,12 +36,14 @@ class SimulatedSensor:
         self._sd_v, self._sd_w = float(sd_v[0]), float(sd_w[0])
         one = key[:1]
 
-        def draws(steps: np.ndarray) -> list[tuple[int, int]]:  # rng.normal_pair_int's two draws
+        def normals(steps: np.ndarray) -> list[tuple[float, float]]:  # rng.normal_pair_int's
             twice = steps * np.uint64(2)
             first = rng.bits(one, twice).tolist()
-            return list(zip(first, rng.bits(one, twice + np.uint64(1)).tolist(), strict=True))
+            second = rng.bits(one, twice + np.uint64(1)).tolist()
+            pair = rng.normal_pair_of_bits
+            return [pair(b1, b2) for b1, b2 in zip(first, second, strict=True)]
 
-        self._draws = rng.StepTable(draws)
+        self._normals = rng.StepTable(normals)
         self._h = float(params.h[agent_id])
         self._r = float(model.r[0])
         self._v = ScheduleCache(params.inputs[agent_id])
@@ -49,7 +51,7 @@ class SimulatedSensor:
 
     def read(self, m: int) -> tuple[float | None, float]:
         """(z(m), r(m)): z(m) = h r(m) + ϑ(m)  (eq3-4)."""
-        n_v, n_w = rng.normal_pair_of_bits(*self._draws[m])
+        n_v, n_w = self._normals[m]
         self._w = n_w * self._sd_w
         return self._h * self._r + n_v * self._sd_v, self._r
 

@@ -152,7 +152,10 @@ class FaultShim:
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 0:
             raise ConfigError(f"tau must be an integer number of steps >= 0, got {tau!r}")
         # the paper's input delay (eq3-1): what the plant applies at m is what was sent at m − τ
-        self.command: DelayLine | None = DelayLine(tau, (stages,)) if tau > 0 else None
+        # (the agent keeps the sums it needs itself)
+        self.command: DelayLine | None = (
+            DelayLine(tau, (stages,), keep_sum=False) if tau > 0 else None
+        )
         self._inner = inner
         self._agent = inner.agent
         self._neighbours = tuple(inner.neighbours)
