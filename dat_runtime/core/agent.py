@@ -132,7 +132,8 @@ class AgentCore:
         eq4-1 as :func:`~dat_runtime.core.algorithm.decide`, regrouped for one agent:
         u^p = α x̂_i^{p−1} − (ε Σ_j θ_ij + α) x̂_i^p + ε Σ_j θ_ij x̂_j^p  (x̂_i^0 := r̂_i).
         """
-        delivered = [inbox[j] for j in sorted(inbox) if inbox[j] is not None]  # θ_ij(m) = 1
+        # θ_ij(m) = 1, summed in the inbox's order (every transport lists neighbours by id)
+        delivered = [x_j for x_j in inbox.values() if x_j is not None]
         u, acc = self._u, self._acc
         np.dot(self._coefficients(len(delivered)), self._pairs, out=u)
         if delivered:
