@@ -148,6 +148,29 @@ def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) ->
         assert cache.value(start) == float(schedule.values(np.array([start]))[0])
 
 
+@settings(max_examples=50, deadline=None)
+@given(
+    k0=st.integers(0, 20_000),
+    tau=st.integers(0, 9),
+    chunk=st.integers(1, 64),
+)
+def test_predictor_inputs_are_the_schedules_values_and_window_sum(
+    k0: int, tau: int, chunk: int
+) -> None:
+    """Each step's (v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)) equals the schedule's values and the
+    Python sum of its window, bit for bit, across chunk boundaries and moving back."""
+    from dat_runtime.core.reference import Exponential, PredictorInputs, Schedule, Window
+
+    schedule = Schedule((Exponential(0.04, 0.98), Window(0.25, 3, 7)))
+    table = PredictorInputs(schedule, tau, chunk=chunk)
+
+    def v(k: int) -> float:
+        return float(schedule.values(np.array([k]))[0]) if k >= 0 else 0.0
+
+    for m in [k0, k0 + 1, k0 + chunk, max(0, k0 - 3), 0, 1]:  # on, across a chunk, then back
+        assert table[m] == (v(m - 1), v(m), sum(v(m + lag) for lag in range(1, tau)))
+
+
 def test_link_counters_copy_total_and_dict() -> None:
     from dat_runtime.transport.base import LinkCounters, total
 

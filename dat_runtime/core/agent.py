@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from dat_runtime.core.delay import DelayLine
 from dat_runtime.core.kalman import NumpyScalarKalman, ScalarKalman
 from dat_runtime.core.params import Mode, Params
-from dat_runtime.core.reference import ScheduleCache
+from dat_runtime.core.reference import PredictorInputs
 
 __all__ = ["AgentCore"]
 
@@ -43,7 +43,7 @@ class AgentCore:
         i = agent_id
         self.id = i
         self.mode = mode
-        self._v_cache = ScheduleCache(params.inputs[i])
+        self._v = PredictorInputs(params.inputs[i], params.tau)  # v(m−1), v(m), v ahead
         self._h = float(params.h[i])
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
         self.r_pred1 = float(params.r_pred0[i])  # r̂_i(m|m−1)
@@ -102,20 +102,20 @@ class AgentCore:
         ``z = None``: no measurement this step (an external sensor was silent); the Kalman filter
         only predicts, and the filter-less modes keep their last value.
         """
+        v_prev, v_now, v_ahead = self._v[m]  # v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)
         if not self._kalman:
             if z is not None:
                 self.r_est = z / self._h
             elif self.r_est != self.r_est:  # nothing measured yet: start from the initial estimate
                 self.r_est = self.kf.r_hat
         elif m >= 1:
-            self.r_est = self.kf.step(self._v_cache.value(m - 1), z)  # eq4-4
+            self.r_est = self.kf.step(v_prev, z)  # eq4-4
         else:
             self.r_est = self.kf.r_hat  # r̂(0): the configured initial estimate
         if self._predictor:
-            v = self._v_cache.values(m, m + self._tau)  # v(m) … v(m+τ−1)
             r_pred1 = self.r_pred1
-            self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v[0]
-            self._out[0] = r_pred1 + sum(v[1:])  # eq4-3 for r̂(m+τ|m)
+            self.r_pred1 = r_pred1 = r_pred1 + self._k_r * (self.r_est - r_pred1) + v_now
+            self._out[0] = r_pred1 + v_ahead  # eq4-3 for r̂(m+τ|m)
             # eq4-2 and eq4-3: x̂(m+τ|m) = x̂(m+1|m) + Σ_{l=1}^{τ−1} u(m+l)
             #                            = s(m) − e(m+1)
             e = self._e

@@ -80,6 +80,28 @@ class ScheduleCache(rng.StepTable[float]):
     values = rng.StepTable.span  # v(k0) … v(k1 − 1), a list
 
 
+class PredictorInputs(rng.StepTable[tuple[float, float, float]]):
+    """Per step m, what one agent's filter and predictors take of its schedule:
+    (v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)), a chunk of steps at a time; v(−1) is 0.
+
+    The sum is made in order of l, as Python's ``sum`` of the window would (the same value).
+    """
+
+    def __init__(self, schedule: Schedule, tau: int, chunk: int = 4096) -> None:
+        def rows(steps: NDArray[np.uint64]) -> list[tuple[float, float, float]]:
+            k0, count = int(steps[0]), len(steps)
+            v = schedule.values(np.arange(k0 - 1, k0 + count + max(tau, 1) - 1))  # from v(k0 − 1)
+            ahead = np.zeros(count)
+            for lag in range(1, tau):
+                ahead += v[1 + lag : 1 + lag + count]
+            if k0 == 0:
+                v[0] = 0.0
+            rows = zip(v[:count].tolist(), v[1 : count + 1].tolist(), ahead.tolist(), strict=True)
+            return list(rows)
+
+        super().__init__(rows, chunk)
+
+
 def input_table(schedules: list[Schedule], k0: int, k1: int) -> NDArray[np.float64]:
     """v_i(k) for k in [k0, k1) and every agent i, shape (k1 − k0, N); shared schedules once."""
     out = np.zeros((k1 - k0, len(schedules)))
