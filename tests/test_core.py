@@ -143,7 +143,7 @@ def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) ->
     schedule = Schedule((Exponential(0.04, 0.98), Window(0.25, 3, 7)))
     cache = ScheduleCache(schedule, chunk=chunk)
     for start in (k0, k0 + 1, max(0, k0 - 3)):  # moving on, then back
-        window = cache.values(start, start + length)
+        window = cache.span(start, start + length)
         assert window == schedule.values(np.arange(start, start + length)).tolist()
         assert cache.value(start) == float(schedule.values(np.array([start]))[0])
 

@@ -77,7 +77,6 @@ class ScheduleCache(rng.StepTable[float]):
         super().__init__(lambda steps: schedule.values(steps.astype(np.int64)).tolist(), chunk)
 
     value = rng.StepTable.__getitem__  # v(k)
-    values = rng.StepTable.span  # v(k0) … v(k1 − 1), a list
 
 
 class PredictorInputs(rng.StepTable[tuple[float, float, float]]):
