@@ -10,10 +10,11 @@
         inbox = transport.collect(m, clock.deadline(m))  # delivered, dropped or lost, per neighbour
         core.decide_and_apply(m, inbox)                  # eq4-1, eq4-5
 
-In lockstep the step rate is set by the path from a neighbour's step-m message to this agent's
-step-(m+1) message: collect, decide, read, predict, publish.  Everything else (the telemetry
-record, its batches, the counters, the heartbeat) is done after ``publish``, while the
-neighbours' messages are on their way, so that path carries only the algorithm.
+In lockstep, what an agent does between its neighbours' step-m messages and its own step-(m+1)
+message (collect, decide, read, predict, publish) holds up every neighbour waiting for it.
+Everything else (the telemetry record, its batches, the counters, the heartbeat) is done after
+``publish``, while the neighbours' messages are on their way, so that path carries only the
+algorithm.
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def run_agent(
 ) -> AgentResult:
     """Run steps ``start`` … ``steps − 1`` (or until ``stop`` is set); returns what was done.
 
-    ``heartbeat`` is told after each step (it writes its file about once a second).
+    ``heartbeat`` is told, at each step, how many are done (it writes its file about once a
+    second).
 
     Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
     loop ends for any reason, so the monitor gets every step that was done.  ``start > 0``: a
@@ -107,10 +109,10 @@ def run_agent(
                 send()
                 batch.start(m)
             add(core.x, r, core.r_est)  # x(m): u(m) is not applied yet
-            inbox = collect(m, deadline(m))
-            decide(m, inbox)  # eq4-1, eq4-5
+            got = collect(m, deadline(m))
+            decide(m, got)  # eq4-1, eq4-5
             advance(m)
-            done = m + 1
+            done, inbox = m + 1, got  # counted once the step is done
     finally:
         count(inbox)
         batch.keep(done - batch.first)  # a step interrupted before its decision is not reported
