@@ -180,10 +180,7 @@ class Network:
     config_file: str | None = None
 
     def zenoh_config(
-        self,
-        lease_ms: int | None = None,
-        options: dict[str, Any] | None = None,
-        connect_timeout_ms: int = 10_000,
+        self, lease_ms: int | None = None, connect_timeout_ms: int = 10_000
     ) -> zenoh.Config:
         return make_config(
             mode=self.mode,
@@ -191,22 +188,15 @@ class Network:
             connect=self.connect,
             config_file=self.config_file,
             lease_ms=lease_ms,
-            options=options,
             connect_timeout_ms=connect_timeout_ms,
         )
 
 
-def open_session(
-    net: Network,
-    lease_ms: int | None,
-    wait_s: float,
-    options: dict[str, Any] | None = None,
-    who: str = "",
-) -> zenoh.Session:
+def open_session(net: Network, lease_ms: int | None, wait_s: float, who: str = "") -> zenoh.Session:
     """Open ``net``'s session.  A client retries its connect endpoints for up to ``wait_s``
     seconds, in attempts of :data:`ATTEMPT_MS` (a signal is acted on between two attempts).
-    ``options``: further Zenoh config entries; ``who`` names the process in the error."""
-    config = net.zenoh_config(lease_ms, options, ATTEMPT_MS)
+    ``who`` names the process in the error."""
+    config = net.zenoh_config(lease_ms, ATTEMPT_MS)
     client = json.loads(config.get_json("mode")) == "client"
     deadline = time.monotonic() + wait_s
     waited = False
@@ -224,7 +214,7 @@ def open_session(
             if not waited:
                 _say(f"waiting for a Zenoh router at {endpoints} (up to {wait_s:.0f} s)")
                 waited = True
-            config = net.zenoh_config(lease_ms, options, ATTEMPT_MS)  # used up by open
+            config = net.zenoh_config(lease_ms, ATTEMPT_MS)  # used up by open
             continue
         if waited:
             _say("connected to the Zenoh router")
@@ -425,7 +415,7 @@ def agent_main(
     )
     if hb is not None:
         hb.waiting(rt.ready_timeout_s, "the Zenoh session")
-    session = open_session(net, rt.lease_ms, rt.ready_timeout_s, None, f"agent {agent_id}")
+    session = open_session(net, rt.lease_ms, rt.ready_timeout_s, f"agent {agent_id}")
     try:
         transport = ZenohTransport(
             session,
