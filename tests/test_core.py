@@ -27,13 +27,12 @@ def test_delay_line_applies_each_decision_exactly_tau_steps_later(
         assert float(ring.applied) == applied[-1]
         # the look-ahead sum is the sum of the pending decisions after the applied one
         assert float(line.ahead_sum) == pytest.approx(float(line.pending()[1:].sum()), abs=1e-9)
-        assert float(line.pending_sum) == pytest.approx(float(line.pending().sum()), abs=1e-9)
         line.push(np.float64(u))
         ring.push(np.float64(u))
     assert applied == [0.0] * min(tau, len(pushes)) + pushes[: max(len(pushes) - tau, 0)]
     np.testing.assert_array_equal(ring.pending(), line.pending())
     with pytest.raises(AttributeError, match="keeps no sum"):
-        ring.pending_sum  # noqa: B018
+        ring.ahead_sum  # noqa: B018
 
 
 def _scripted_run(params, steps, inbox_for):
@@ -137,13 +136,13 @@ def test_modes_publish_what_they_decide_from() -> None:
 )
 def test_schedule_cache_equals_the_schedule(k0: int, length: int, chunk: int) -> None:
     """The agent's chunked v(k) is the schedule's own, value for value (bit-equal), across chunk
-    boundaries and for windows longer than a chunk."""
+    boundaries and moving back."""
     from dat_runtime.core.reference import Exponential, Schedule, ScheduleCache, Window
 
     schedule = Schedule((Exponential(0.04, 0.98), Window(0.25, 3, 7)))
     cache = ScheduleCache(schedule, chunk=chunk)
     for start in (k0, k0 + 1, max(0, k0 - 3)):  # moving on, then back
-        window = cache.span(start, start + length)
+        window = [cache.value(k) for k in range(start, start + length)]
         assert window == schedule.values(np.arange(start, start + length)).tolist()
         assert cache.value(start) == float(schedule.values(np.array([start]))[0])
 

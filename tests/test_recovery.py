@@ -126,9 +126,8 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
         return telemetry.pack(records, LinkCounters(received=d * (s + k)), [(s + k, 0, 0)] * d)
 
     (port,) = free_tcp_ports(1)
-    stamped = {"timestamping/enabled": True}  # as an agent process: tells what came from a cache
-    agent = ZenohTransport.open(
-        make_config(listen=[loopback(port)], options=stamped),
+    agent = ZenohTransport.open(  # its telemetry is stamped: tells what came from a cache
+        make_config(listen=[loopback(port)]),
         run=run,
         agent=0,
         neighbours=[],

@@ -224,7 +224,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
     # the agents sent their last, partial batch as they stopped, and the monitor kept it: every
     # agent's steps are there without a hole up to the one it stopped at.  In lockstep an agent
     # is at most one step ahead of each neighbour, so they stop within the graph's diameter
-    # (3 here) of each other, plus one for a step cut short after its record was taken
+    # (3 here) of each other (the bound allows one more)
     x = _trace(out)["x"].reshape(recorded, 4)
     held = np.isfinite(x)
     last = [int(np.flatnonzero(held[:, i])[-1]) + 1 for i in range(4)]

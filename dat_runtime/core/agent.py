@@ -43,7 +43,7 @@ class AgentCore:
         i = agent_id
         self.id = i
         self.mode = mode
-        self._v = PredictorInputs(params.inputs[i], params.tau)  # v(m−1), v(m), v ahead
+        self._v = PredictorInputs(params.inputs[i], params.tau)  # per step m: v(m−1), v(m), …
         self._h = float(params.h[i])
         self.x = params.x0[i].astype(np.float64).copy()  # x_i(m), the plant
         self.r_pred1 = float(params.r_pred0[i])  # r̂_i(m|m−1)
@@ -83,7 +83,6 @@ class AgentCore:
         self._e = self.x - params.x_hat0[i].astype(np.float64)
         self._decay = np.array(1.0 - float(params.k_x))
         self._s = self.x + command.pending().sum(axis=0) if self._predictor else None
-        self._tau = params.tau
         # what is published, with r̂(m+τ|m) in front: [x̂^0, x̂^1 … x̂^n] (x̂^0 := r̂, eq4-1), so
         # that (x̂^{p−1}, x̂^p) for p = 1 … n are the two rows of one strided view of it
         self._out = np.zeros(params.stages + 1)

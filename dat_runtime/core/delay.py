@@ -16,10 +16,10 @@ __all__ = ["DelayLine"]
 
 
 class DelayLine:
-    """Ring buffer of the τ pending decisions, with their sum kept incrementally.
+    """Ring buffer of the τ pending decisions, with their look-ahead sum kept incrementally.
 
-    ``keep_sum=False``: the ring buffer alone (``pending_sum`` and ``ahead_sum`` are not
-    available), for a user that keeps the sums it needs itself.
+    ``keep_sum=False``: the ring buffer alone (``ahead_sum`` is not available), for a user that
+    keeps the sums it needs itself.
     """
 
     def __init__(self, tau: int, shape: tuple[int, ...], *, keep_sum: bool = True) -> None:
@@ -30,8 +30,8 @@ class DelayLine:
         # a view of each slot, made once (an agent pushes each step); [k, ...] is a view for 0-d too
         self._slots = [self._buf[k, ...] for k in range(tau)]
         self._head = 0  # slot of u(m)
-        # Σ_{l=0}^{τ-1} u(m+l): u(m), applied now, and what eq4-3 adds on top of x̂(m+1|m)
-        self._sum = np.zeros(shape) if keep_sum else None
+        # Σ_{l=1}^{τ-1} u(m+l): what eq4-3 adds on top of x̂(m+1|m) to reach x̂(m+τ|m)
+        self._ahead = np.zeros(shape) if keep_sum else None
 
     @property
     def applied(self) -> NDArray[np.float64]:
@@ -39,17 +39,11 @@ class DelayLine:
         return self._slots[self._head]
 
     @property
-    def pending_sum(self) -> NDArray[np.float64]:
-        """Σ_{l=0}^{τ-1} u(m+l), every decision in flight (one array, updated in place by
-        :meth:`push`; do not modify)."""
-        if self._sum is None:
-            raise AttributeError("this delay line keeps no sum (keep_sum=False)")
-        return self._sum
-
-    @property
     def ahead_sum(self) -> NDArray[np.float64]:
-        """Σ_{l=1}^{τ-1} u(m+l): the pending decisions after the applied one (a new array)."""
-        return self.pending_sum - self.applied
+        """Σ_{l=1}^{τ-1} u(m+l) (a view; do not modify)."""
+        if self._ahead is None:
+            raise AttributeError("this delay line keeps no sum (keep_sum=False)")
+        return self._ahead
 
     def pending(self) -> NDArray[np.float64]:
         """u(m), …, u(m+τ−1) in step order (a copy), shape (τ, *shape)."""
@@ -57,10 +51,10 @@ class DelayLine:
 
     def push(self, u_new: NDArray[np.float64]) -> None:
         """Store u(m+τ) in the slot of the applied u(m) and advance to step m+1."""
-        slot = self._slots[self._head]
-        self._head = (self._head + 1) % self.tau
-        if self._sum is not None:
-            # the window moves from {m..m+τ-1} to {m+1..m+τ}  (τ = 1: the sum is u(m+1) exactly)
-            self._sum -= slot
-            self._sum += u_new
-        np.copyto(slot, u_new)
+        slots, slot = self._slots, self._head
+        self._head = (slot + 1) % self.tau
+        if self._ahead is not None and self.tau > 1:
+            # the look-ahead window moves from {m+1..m+τ-1} to {m+2..m+τ}
+            self._ahead -= slots[self._head]
+            self._ahead += u_new
+        np.copyto(slots[slot], u_new)

@@ -81,7 +81,8 @@ class ScheduleCache(rng.StepTable[float]):
 
 class PredictorInputs(rng.StepTable[tuple[float, float, float]]):
     """Per step m, what one agent's filter and predictors take of its schedule:
-    (v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)), a chunk of steps at a time; v(−1) is 0.
+    (v(m−1), v(m), Σ_{l=1}^{τ−1} v(m+l)), a chunk of steps at a time (v(−1) is the schedule's:
+    0 for any schedule that starts at step 0 or later; the filter takes v(m−1) from m = 1 on).
 
     The sum is made in order of l, as Python's ``sum`` of the window would (the same value).
     """
@@ -93,8 +94,6 @@ class PredictorInputs(rng.StepTable[tuple[float, float, float]]):
             ahead = np.zeros(count)
             for lag in range(1, tau):
                 ahead += v[1 + lag : 1 + lag + count]
-            if k0 == 0:
-                v[0] = 0.0
             rows = zip(v[:count].tolist(), v[1 : count + 1].tolist(), ahead.tolist(), strict=True)
             return list(rows)
 

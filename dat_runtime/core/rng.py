@@ -174,16 +174,6 @@ class StepTable(Generic[Row]):
             i = 0
         return self._rows[i]
 
-    def span(self, first: int, stop: int) -> list[Row]:
-        """The rows of steps ``first`` … ``stop`` − 1 (made on their own if longer than a chunk)."""
-        i = first - self._k0
-        if not (0 <= i and stop - self._k0 <= len(self._rows)):
-            if stop - first > self._chunk:
-                return self._make(np.arange(first, stop, dtype=np.uint64))
-            self._move(first)
-            i = 0
-        return self._rows[i : i + stop - first]
-
     def _move(self, step: int) -> None:
         if step < 0:
             raise IndexError(f"step {step} < 0")

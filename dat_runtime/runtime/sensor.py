@@ -36,7 +36,7 @@ class SimulatedSensor:
         self._sd_v, self._sd_w = float(sd_v[0]), float(sd_w[0])
         one = key[:1]
 
-        def normals(steps: np.ndarray) -> list[tuple[float, float]]:  # rng.normal_pair_int's
+        def normals(steps: np.ndarray) -> list[tuple[float, float]]:  # rng.normal_pair_int(key, m)
             twice = steps * np.uint64(2)
             first = rng.bits(one, twice).tolist()
             second = rng.bits(one, twice + np.uint64(1)).tolist()
