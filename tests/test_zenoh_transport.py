@@ -371,6 +371,61 @@ def test_a_restarted_neighbour_rejoins_and_both_get_back_in_step(agents) -> None
     assert (ca.gone, ca.back, ca.received, ca.lost) == (1, 1, 6, 18)
 
 
+def test_a_message_put_during_an_outage_comes_from_the_answer_however_long_the_wait(agents) -> None:
+    """Agent 1 (a bare session here) falls out of step (its token goes and comes back) and agent
+    0 waits for its step-3 message.  Long after that collect began, agent 1's step-4 message comes
+    on its key: its step-3 one was put while the route was down, and only agent 1's answer to a
+    query holds it, a moment later.  Agent 0 waits for that answer from when it learnt that agent 1
+    was past step 3, not from when the collect began (which made it give up at once after a router
+    restart), and takes the message as recovered."""
+    graph, n, run, ask_every = _path(2), 3, "outage", 0.2
+    ts, ports = agents(graph, run, n=n, only=[0], timeout=30.0, ask_every=ask_every)
+    a = ts[0]
+    rid, key = a.run_id, keys.predicted(run, 1)
+    latest: list[bytes] = []  # what agent 1 answers with
+
+    def answer(query: zenoh.Query) -> None:
+        for payload in list(latest):
+            query.reply(keys.latest(run, 1), payload)
+
+    def put(m: int) -> None:
+        b.put(key, codec.encode_prediction(rid, 1, m, _value(1, m, n)))
+
+    def until(cond) -> None:
+        end = time.monotonic() + 10
+        while not cond():
+            assert time.monotonic() < end
+            time.sleep(0.01)
+
+    with zenoh.open(_agent_config(1, graph, ports)) as b:
+        queryable = b.declare_queryable(keys.latest(run, 1), answer)
+        sub = b.declare_subscriber(keys.predicted(run, 0), lambda _sample: None)
+        token = b.liveliness().declare_token(keys.alive(run, 1))
+        a.wait_ready(10)
+        for m in range(3):
+            put(m)
+            assert a.collect(m)[1].tobytes() == _value(1, m, n).tobytes()
+        token.undeclare()
+        until(lambda: 1 not in a.alive())
+        token = b.liveliness().declare_token(keys.alive(run, 1))
+        until(lambda: 1 in a.alive())  # back: out of step
+        got: dict = {}
+        collecting = threading.Thread(target=lambda: got.update(a.collect(3)))
+        collecting.start()
+        time.sleep(1.5 + 5 * ask_every)  # longer than an answer is waited for
+        put(4)
+        time.sleep(0.1)
+        latest[:] = [codec.encode_prediction(rid, 1, m, _value(1, m, n)) for m in (3, 4)]
+        collecting.join(30)
+        assert not collecting.is_alive()
+        assert got[1].tobytes() == _value(1, 3, n).tobytes()
+        assert a.collect(4)[1].tobytes() == _value(1, 4, n).tobytes()  # from the key: in step
+        c = a.counters()[1]
+        assert (c.received, c.recovered, c.lost, c.late, c.gone, c.back) == (5, 1, 0, 0, 1, 1)
+        for entity in (token, sub, queryable):
+            entity.undeclare()
+
+
 def test_a_vanished_neighbour_is_waited_for_and_taken_back_when_it_is_restarted(agents) -> None:
     """With ``vanished_wait`` (lockstep under a supervisor) agent 0 does not run on when agent 1
     closes mid-run: it holds at its step, and the restarted agent 1 rejoins there, so neither

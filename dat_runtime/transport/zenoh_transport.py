@@ -55,8 +55,9 @@ one too far ahead to keep, or from j's answer to a query, below) and at step m:
   was heard from j (a message kept from before an outage proves nothing);
 - s_j ≥ m: j is at or past step m, and its step-m message, put before its later ones, is not
   coming on its key (lost in the outage, or sent before this process existed): i does not wait,
-  except, when s_j < m + 4, for j's answer (below; at most 5 ``ask_every``), which holds the
-  message if j still has it;
+  except, when s_j < m + 4, for j's answer (below), which holds the message if j still has it:
+  for a complete answer to a query asked since i learnt s_j ≥ m, at most 5 ``ask_every`` from
+  then (not from the start of the collect, which may have waited through the whole outage);
 - otherwise (j is behind, or not heard from since it came back): i waits while j makes progress,
   at most ``timeout`` seconds since its last message (or since it came back), so a neighbour
   catching up is waited for and a silent one is not waited for again and again.
@@ -291,9 +292,15 @@ class ZenohTransport:
         self._newest: dict[int, int] = {}  # j -> newest step heard from j since it left step
         self._heard = dict.fromkeys(nb, now)  # j -> when j was last heard from (or came back)
         self._asked: dict[int, float] = {}  # j -> when j was last asked for its newest prediction
-        self._answered_at: dict[int, float] = {}  # j -> when an answer from j last came in
+        # j -> when the newest query j answered in full was asked (not when the answer came in:
+        # an answer to an older query may arrive after a newer one is asked)
+        self._answered_at: dict[int, float] = {}
+        # j -> when j was first seen at or past the step being collected (see _waits_for)
+        self._past_at: dict[int, float] = {}
         self._seen: set[int] = set()  # neighbours whose token was seen at least once
-        self._answers: deque[tuple[int, bytes]] = deque()  # filled by the query callbacks
+        # (j, payload or None: the answer is complete, when the query was asked), filled by the
+        # query callbacks
+        self._answers: deque[tuple[int, bytes | None, float]] = deque()
         # (j, payload) of each prediction, queued by the subscribers' callbacks (Zenoh threads), and
         # None for a liveliness change or an answer (kept apart): collect sleeps on this queue
         self._inbox: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
@@ -767,12 +774,17 @@ class ZenohTransport:
             # (its last few payloads) holds it: ask once and wait for that answer, briefly
             if newest - self._step >= _ANSWER_DEPTH:
                 return False
-            if self._asked.get(j, -math.inf) < start:
+            # The wait counts from when j was first seen past it, not from the start of the
+            # collect: that can have begun long before, during the outage that lost the message
+            since = self._past_at.get(j, -math.inf)
+            if since < start:
+                since = self._past_at[j] = now
                 self._ask(j)
             # (asked again every ask_every by collect: right after a reconnection the first
-            # query can find no route to j's queryable yet)
-            answered = self._answered_at.get(j, -math.inf) >= start
-            return not answered and now < start + 5 * self._ask_every
+            # query can find no route to j's queryable yet).  Only an answer to a query asked
+            # since then can hold the message
+            answered = self._answered_at.get(j, -math.inf) >= since
+            return not answered and now < since + 5 * self._ask_every
         return self._expected(j, now) and now < self._heard[j] + self.timeout
 
     def _expected(self, j: int, now: float) -> bool:
@@ -808,19 +820,28 @@ class ZenohTransport:
             self._newest.pop(j, None)
 
     def _ask(self, j: int) -> None:
-        """Ask j for its newest prediction; the answer arrives through ``_answers``."""
-        self._asked[j] = time.monotonic()
+        """Ask j for its newest predictions; they arrive through ``_answers``, then, once the
+        query is complete and if j replied, ``(j, None, asked)``."""
+        asked = self._asked[j] = time.monotonic()
         answers, inbox = self._answers, self._inbox
+        replied = False
 
         def on_reply(reply: zenoh.Reply) -> None:
+            nonlocal replied
             if reply.ok is not None:
-                answers.append((j, reply.ok.payload.to_bytes()))
+                replied = True
+                answers.append((j, reply.ok.payload.to_bytes(), asked))
                 inbox.put(None)  # wakes collect
+
+        def on_done() -> None:  # called after the last reply (or the timeout)
+            if replied:  # no reply: no route to j's queryable yet, or j is gone
+                answers.append((j, None, asked))
+                inbox.put(None)
 
         try:
             self._session.get(
                 keys.latest(self._run, j),
-                on_reply,
+                zenoh.handlers.Callback(on_reply, on_done),
                 consolidation=zenoh.ConsolidationMode.NONE,  # every payload, not the newest
                 timeout=max(1.0, 5 * self._ask_every),
             )
@@ -838,8 +859,10 @@ class ZenohTransport:
     def _take_answers(self) -> None:
         answers = self._answers
         while answers:
-            j, payload = answers.popleft()
-            self._answered_at[j] = time.monotonic()
+            j, payload, asked = answers.popleft()
+            if payload is None:  # j's whole answer to the query asked then is in
+                self._answered_at[j] = max(asked, self._answered_at.get(j, -math.inf))
+                continue
             self._last_answer.setdefault(j, deque(maxlen=_ANSWER_DEPTH)).append(payload)
             self._take(j, payload, answer=True)
 
