@@ -34,6 +34,12 @@ __all__ = ["Engine", "SimResult", "numba_available", "simulate"]
 Engine = Literal["auto", "numba", "numpy"]
 
 _CHUNK = 256  # steps of the input schedule tabulated at a time
+# The compiled engine splits the rows over the cores from this many stage entries (rows × n) on;
+# below it, one thread.  A step of a small problem takes microseconds, less than handing work to
+# another thread, and on a busy machine each step's wait for a descheduled worker can cost a
+# scheduler time slice: the paper example (4 rows) took 45 s instead of 0.1 s for 3,000 steps in
+# 12 of 64 test runs beside two busy processes, and in none of 12 on one thread.
+_PARALLEL_FROM = 2048
 
 
 @dataclass
@@ -212,9 +218,13 @@ class _NumbaEngine:
     doing the reference side, the consensus, the plant and the next step's predictor."""
 
     def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
+        import numba
+
         from dat_runtime import kernel
 
         self.kernel, self.params, self.st = kernel, params, st
+        self.numba = numba
+        self.threads = 1 if st.x.size < _PARALLEL_FROM else numba.get_num_threads()
         n_agents, edges = params.n_agents, params.edges
         n_edges = len(edges)
         e_idx = np.arange(n_edges)
@@ -246,7 +256,13 @@ class _NumbaEngine:
         self.x_cur = np.empty_like(st.x)
         self.x_next = np.empty_like(st.x)
         if st.use_pred:  # step 0's predictions; later steps' come out of the fused pass
-            kernel.predict_rows(st.x, st.x_hat1, self.buf[0], self.ahead, params.k_x, self.x_cur)
+            previous = self._use_threads()
+            try:
+                kernel.predict_rows(
+                    st.x, st.x_hat1, self.buf[0], self.ahead, params.k_x, self.x_cur
+                )
+            finally:
+                numba.set_num_threads(previous)
         else:
             np.copyto(self.x_cur, st.x)
 
@@ -255,15 +271,26 @@ class _NumbaEngine:
         """Keep step m's inputs and outputs: the compiled pass does the reference side per row."""
         self.inputs, self.seen = inputs, (r_seen, r_used, self.r_out)
 
+    def _use_threads(self) -> int:
+        """Set this thread's numba thread count to the engine's; returns the one it replaces
+        (restored after each call: the count is the calling thread's, and may be the user's)."""
+        previous = self.numba.get_num_threads()
+        self.numba.set_num_threads(self.threads)
+        return previous
+
     def consensus(self, m: int) -> None:
         p, st = self.params, self.st
-        self.kernel.delivered(self.keys, self.thresh, m, self.theta)
-        self.kernel.step_rows(
-            m, self.links, self.theta, (p.eps, p.alpha, p.k_x, p.k_r), (st.use_kf, st.use_pred),
-            self.noise_key, self.model, (st.ref.r, st.r_hat, st.p_kf, st.r_pred1), self.inputs,
-            self.seen, (st.x, st.x_hat1, self.buf, self.ahead,
-            self.head), self.x_cur, self.x_next,
-        )  # fmt: skip
+        previous = self._use_threads()
+        try:
+            self.kernel.delivered(self.keys, self.thresh, m, self.theta)
+            self.kernel.step_rows(
+                m, self.links, self.theta, (p.eps, p.alpha, p.k_x, p.k_r), (st.use_kf, st.use_pred),
+                self.noise_key, self.model, (st.ref.r, st.r_hat, st.p_kf, st.r_pred1), self.inputs,
+                self.seen, (st.x, st.x_hat1, self.buf, self.ahead,
+                self.head), self.x_cur, self.x_next,
+            )  # fmt: skip
+        finally:
+            self.numba.set_num_threads(previous)
         self.x_cur, self.x_next = self.x_next, self.x_cur
         if self.head >= 0:
             self.head = (self.head + 1) % len(self.buf)

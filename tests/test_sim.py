@@ -71,6 +71,37 @@ def test_compiled_and_numpy_engines_agree_on_a_random_graph(mode: Mode, model: s
         assert np.abs(a - b).max() <= 1e-12 * scale, name
 
 
+def test_compiled_engine_gives_the_same_bits_on_one_thread_or_all(monkeypatch) -> None:
+    """Each row is computed alone, so splitting the rows over threads changes no bit; small
+    problems run on one thread, large ones on numba's count; and the caller's count is kept."""
+    numba = pytest.importorskip("numba")
+    from dat_runtime import sim
+
+    params = paper(
+        "graph={kind='erdos-renyi', agents=30, prob=0.2, seed=3}",
+        "reference.initial={kind='uniform', low=0.0, high=10.0, seed=1}",
+        "algorithm.epsilon=0.05",
+        "reference.input={kind='piecewise', segments=[{start=2, stop=30, value=0.2}]}",
+        "algorithm.allow_inadmissible=true",
+    )
+    before = numba.get_num_threads()
+    runs = []
+    for start in (0, 10**9):  # every problem split over the threads, then none
+        monkeypatch.setattr(sim, "_PARALLEL_FROM", start)
+        runs.append(simulate(params, trials=5, steps=150, seed=9, all_stages=True, engine="numba"))
+        assert numba.get_num_threads() == before
+    for name in ("stages", "x", "r", "r_hat"):
+        assert np.array_equal(getattr(runs[0], name), getattr(runs[1], name)), name
+    monkeypatch.undo()
+
+    def threads(trials: int) -> int:
+        st = sim._State(params, trials, 0, Mode.FULL)
+        return sim._NumbaEngine(params, trials, 0, st).threads
+
+    assert threads(1) == 1  # 30 rows × 10 stages
+    assert threads(10) == before  # 300 rows × 10 stages ≥ _PARALLEL_FROM
+
+
 def test_no_drops_no_noise_converges_to_lemma4_to_1e_9() -> None:
     params = paper(*EXACT)
     x_star = theory.lemma4(params)
