@@ -32,6 +32,18 @@ def paper_params() -> Params:
     return paper()
 
 
+def wait_for(pred, timeout: float, what: str, every: float = 0.1) -> None:
+    """Poll ``pred()`` every ``every`` s until it is true; AssertionError after ``timeout`` s."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(every)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def stop(proc, grace_s: float = 30.0) -> None:
     """Stop a process a test started, if it still runs: SIGTERM, then SIGKILL after ``grace_s``."""
     import signal

@@ -18,6 +18,8 @@ from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.health import GRACE_S, Heartbeat, check
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
+from .conftest import wait_for
+
 # -- the file and the check -----------------------------------------------------------------------
 
 
@@ -139,15 +141,6 @@ def _pid1_of(unshare: subprocess.Popen[str], timeout: float = 10) -> int:
     raise AssertionError("unshare started no child")
 
 
-def _wait_for(pred, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def _stop(procs: list[subprocess.Popen[str]]) -> None:
     for p in procs:
         if p.poll() is None:
@@ -175,7 +168,7 @@ def test_pid1_waiting_for_a_missing_router_stops_on_sigterm(tmp_path: Path) -> N
     }
     agent = _as_pid1(["agent"], env)
     try:
-        _wait_for(hb.exists, 30, "the heartbeat file")
+        wait_for(hb.exists, 30, "the heartbeat file")
         data = json.loads(hb.read_text())
         assert data["pid"] == 1 and data["phase"] == "waiting"
         assert _cli("health", str(hb)).returncode == 0
@@ -240,10 +233,10 @@ def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path)
                 return -1
             return data["step"] if data["phase"] == "running" else -1
 
-        _wait_for(lambda: all(step_of(f) > 50 for f in hbs), 90, "every agent's loop running")
+        wait_for(lambda: all(step_of(f) > 50 for f in hbs), 90, "every agent's loop running")
         assert json.loads(hbs[0].read_text())["pid"] == 1
         first = step_of(hbs[0])
-        _wait_for(lambda: step_of(hbs[0]) > first, 10, "agent 0's heartbeat to advance")
+        wait_for(lambda: step_of(hbs[0]) > first, 10, "agent 0's heartbeat to advance")
         res = _cli("health", str(hbs[0]))
         assert res.returncode == 0 and res.stdout.startswith("healthy: agent 0 running at step")
 
@@ -259,7 +252,7 @@ def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path)
         finally:
             os.kill(pid1, signal.SIGCONT)
         stuck_at = step_of(hbs[0])
-        _wait_for(lambda: step_of(hbs[0]) > stuck_at, 30, "agent 0 to advance again")
+        wait_for(lambda: step_of(hbs[0]) > stuck_at, 30, "agent 0 to advance again")
         assert _cli("health", str(hbs[0])).returncode == 0
 
         t0 = time.monotonic()
@@ -295,7 +288,7 @@ def test_the_monitor_waits_for_its_router_and_writes_its_heartbeat(tmp_path: Pat
     router = None
     phases: set[str] = set()
     try:
-        _wait_for(hb.exists, 30, "the monitor's heartbeat")
+        wait_for(hb.exists, 30, "the monitor's heartbeat")
         time.sleep(2.0)  # the monitor is trying to reach a router that is not there yet
         assert json.loads(hb.read_text())["phase"] == "waiting"
         router = subprocess.Popen(

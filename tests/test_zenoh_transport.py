@@ -378,6 +378,8 @@ def test_a_message_put_during_an_outage_comes_from_the_answer_however_long_the_w
     query holds it, a moment later.  Agent 0 waits for that answer from when it learnt that agent 1
     was past step 3, not from when the collect began (which made it give up at once after a router
     restart), and takes the message as recovered."""
+    from .conftest import wait_for  # here: this file also runs as a script (its child agents)
+
     graph, n, run, ask_every = _path(2), 3, "outage", 0.2
     ts, ports = agents(graph, run, n=n, only=[0], timeout=30.0, ask_every=ask_every)
     a = ts[0]
@@ -391,12 +393,6 @@ def test_a_message_put_during_an_outage_comes_from_the_answer_however_long_the_w
     def put(m: int) -> None:
         b.put(key, codec.encode_prediction(rid, 1, m, _value(1, m, n)))
 
-    def until(cond) -> None:
-        end = time.monotonic() + 10
-        while not cond():
-            assert time.monotonic() < end
-            time.sleep(0.01)
-
     with zenoh.open(_agent_config(1, graph, ports)) as b:
         queryable = b.declare_queryable(keys.latest(run, 1), answer)
         sub = b.declare_subscriber(keys.predicted(run, 0), lambda _sample: None)
@@ -406,9 +402,9 @@ def test_a_message_put_during_an_outage_comes_from_the_answer_however_long_the_w
             put(m)
             assert a.collect(m)[1].tobytes() == _value(1, m, n).tobytes()
         token.undeclare()
-        until(lambda: 1 not in a.alive())
+        wait_for(lambda: 1 not in a.alive(), 10, "agent 1's token to go", every=0.01)
         token = b.liveliness().declare_token(keys.alive(run, 1))
-        until(lambda: 1 in a.alive())  # back: out of step
+        wait_for(lambda: 1 in a.alive(), 10, "agent 1's token back", every=0.01)  # out of step
         got: dict = {}
         collecting = threading.Thread(target=lambda: got.update(a.collect(3)))
         collecting.start()
