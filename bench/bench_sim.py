@@ -1,6 +1,6 @@
 """Simulator throughput in agent·stage·steps per second, and vectorised vs per-agent core.
 
-    python bench/bench_sim.py            # the figures quoted in the README
+    python bench/bench_sim.py            # the figures in docs/benchmarks.md
     python bench/bench_sim.py --quick    # a smaller run to check the script works
 
 (a) the paper example with n = 100, M = 1000 trials, T = 1000 steps;
