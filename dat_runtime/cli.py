@@ -1,28 +1,53 @@
 """Command line: parse -> config -> one call -> exit code.
 
+Every command parses its options, loads its config and makes one call: into the application
+layer (:mod:`dat_runtime.app`), which does the orchestration and prints nothing, or, for
+``agent``, ``monitor`` and ``router``, into the runtime.  This module prints: one output helper
+(:func:`say`) for lines of text, rich tables for figures.
+
 Every command takes an optional CONFIG (TOML; the embedded paper example when omitted) and
-``--set dotted.key=value`` overrides.  Bad input prints ``error: <field>: <reason>`` and exits 2.
-``agent``, ``monitor`` and ``router`` also read their options from ``DAT_*`` environment variables
-and a Zenoh config file (:mod:`dat_runtime.settings` has the precedence).
+``--set dotted.key=value`` overrides.  Bad input, a usage error included, prints one line,
+``error: <field>: <reason>``, and exits 2.  ``agent``, ``monitor`` and ``router`` also read their
+options from ``DAT_*`` environment variables and a Zenoh config file (:mod:`dat_runtime.settings`
+has the precedence).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sys
-import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from typer.core import TyperCommand
 
 from dat_runtime import __version__, config, settings
+from dat_runtime.app import monitor as monitor_app
+from dat_runtime.app import run as run_app
+from dat_runtime.app import theory as theory_app
+from dat_runtime.app.report import Summary
+from dat_runtime.dashboard.plots import plot as make_plots
+from dat_runtime.dashboard.sink import parse_target
 from dat_runtime.errors import ConfigError, DatError
+from dat_runtime.runtime.agent_exec import exec_agent
+from dat_runtime.runtime.health import check
+from dat_runtime.runtime.process import (
+    AgentPlan,
+    AgentSpec,
+    Network,
+    Stopped,
+    monitor_main,
+    on_signals,
+    router_main,
+)
 
 app = typer.Typer(
     add_completion=False,
@@ -32,6 +57,87 @@ app = typer.Typer(
 )
 out_console = Console()
 err_console = Console(stderr=True, soft_wrap=True)  # a line of text stays one line
+
+
+def say(text: str, *, err: bool = False, style: str | None = None) -> None:
+    """Print one line as it is (no rich markup, no highlighting): on stdout, or with ``err`` on
+    stderr (status lines, warnings)."""
+    (err_console if err else out_console).print(text, markup=False, highlight=False, style=style)
+
+
+class _Terminal:
+    """The application layer's :class:`~dat_runtime.app.report.Report` on this terminal."""
+
+    def status(self, text: str) -> None:
+        say(text, err=True)
+
+    @contextmanager
+    def steps(self, total: int) -> Iterator[Callable[[int], None]]:
+        with Progress(
+            TextColumn("simulating"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            transient=True,
+        ) as bar:
+            task = bar.add_task("steps", total=total)
+            yield lambda done: bar.update(task, completed=done)
+
+    def summary(self, summary: Summary) -> None:
+        _print_summary(summary)
+
+
+# -- --rerun KIND ARG as two words -------------------------------------------------------------
+
+_HOST = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9]([A-Za-z0-9.-]*[A-Za-z0-9])?)(:\d{1,5})?")
+
+
+def _takes(kind: str, word: str) -> bool:
+    """Whether ``word``, typed after ``--rerun KIND``, is KIND's argument."""
+    if word.startswith("-"):
+        return False
+    if kind in ("save", "connect"):  # these always take one: the file, the URL
+        return True
+    # serve's is optional: HOST[:PORT], never a CONFIG file
+    return (
+        kind == "serve"
+        and _HOST.fullmatch(word) is not None
+        and not word.endswith(".toml")
+        and not os.path.exists(word)
+    )
+
+
+def join_rerun(args: list[str]) -> list[str]:
+    """``--rerun save FILE.rrd`` (``connect URL``, ``serve HOST[:PORT]``) typed as two words
+    becomes the one value ``--rerun 'save FILE.rrd'``; ``--rerun=save FILE.rrd`` too."""
+    out: list[str] = []
+    i = 0
+    while i < len(args):
+        word = args[i]
+        if word == "--":
+            return out + args[i:]
+        if word == "--rerun" and i + 2 < len(args) and _takes(args[i + 1], args[i + 2]):
+            out += [word, f"{args[i + 1]} {args[i + 2]}"]
+            i += 3
+            continue
+        kind = word.removeprefix("--rerun=")
+        if kind != word and i + 1 < len(args) and _takes(kind, args[i + 1]):
+            out.append(f"--rerun={kind} {args[i + 1]}")
+            i += 2
+            continue
+        out.append(word)
+        i += 1
+    return out
+
+
+class _RerunCommand(TyperCommand):
+    """A command with ``--rerun``: its value may be typed as two words."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        return super().parse_args(ctx, join_rerun(args))
+
 
 ConfigArg = Annotated[
     Path | None,
@@ -47,17 +153,20 @@ RerunOpt = Annotated[
     str,
     typer.Option(
         "--rerun",
-        help="Dashboard: off | 'save FILE.rrd' | 'connect URL' | 'serve [HOST[:PORT]]' | spawn.",
+        help="Dashboard: off | save FILE.rrd | connect URL | serve [HOST[:PORT]] | spawn.",
     ),
 ]
 AllowOpt = Annotated[
     bool, typer.Option("--allow-inadmissible", help="Run gains outside the paper's ranges.")
 ]
+OutOpt = Annotated[Path | None, typer.Option(help="Results directory.")]
+OverwriteOpt = Annotated[bool, typer.Option(help="Replace results already in --out.")]
+AllStagesOpt = Annotated[bool, typer.Option(help="Record every stage in the trace.")]
 
 
 def _version(value: bool) -> None:
     if value:
-        out_console.print(f"dat-runtime {__version__}")
+        say(f"dat-runtime {__version__}")
         raise typer.Exit()
 
 
@@ -76,10 +185,28 @@ def _load(path: Path | None, sets: list[str] | None, extra: dict[str, Any]) -> c
     return config.load(path, overrides)
 
 
+def _allow(flag: bool) -> str | None:
+    """``--allow-inadmissible`` as a config override: the run's processes and its recorded
+    config then see it too."""
+    return "true" if flag else None
+
+
+def _text(value: str | None) -> str | None:
+    """A string option as a TOML override value."""
+    return None if value is None else f'"{value}"'
+
+
 def _fmt(value: float | None, digits: int = 6) -> str:
     if value is None or value != value:  # None or NaN
         return "n/a"
     return f"{value:.{digits}g}"
+
+
+def _stage_counts(text: str) -> list[int]:
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(f"--stages {text!r}: expected comma-separated integers") from None
 
 
 @app.command()
@@ -92,17 +219,10 @@ def theory(
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """λ2(L̄), d̄_max, admissible gains, α/β, and per n the bound and lem4's last stage."""
-    from dat_runtime.core import theory as th_mod
-
-    cfg = _load(config_path, sets, {})
-    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
-    try:
-        ns = sorted({int(s) for s in stages.split(",") if s.strip()} | {params.stages})
-    except ValueError:
-        raise DatError(f"--stages {stages!r}: expected comma-separated integers") from None
-    if not ns or min(ns) < 1:
-        raise DatError("--stages: stage counts must be >= 1")
-    th = th_mod.analyse(params)
+    counts = _stage_counts(stages)
+    cfg = _load(config_path, sets, {"algorithm.allow_inadmissible": _allow(allow_inadmissible)})
+    tables = theory_app.tabulate(config.resolve(cfg), counts)
+    params, th = tables.params, tables.theory
     t = Table(title="Expected graph and gains", show_header=False)
     t.add_row("agents N, links |E|", f"{params.n_agents}, {len(params.edges)}")
     t.add_row("λ2(L̄)", _fmt(th.lambda2))
@@ -114,30 +234,23 @@ def theory(
     t.add_row("β = α + ε λ2", _fmt(th.beta))
     t.add_row("α/β", _fmt(th.ratio))
     t.add_row("rate ρ(M) (eq5-15)", _fmt(th.rate))
-    r_star = params.r_star
-    t.add_row(
-        "r̄*, ‖r̃*‖",
-        f"{_fmt(r_star.mean())}, {_fmt(float(((r_star - r_star.mean()) ** 2).sum() ** 0.5))}",
-    )
+    t.add_row("r̄*, ‖r̃*‖", f"{_fmt(tables.r_star_mean)}, {_fmt(tables.r_tilde_norm)}")
     out_console.print(t)
-    problems = th_mod.admissibility_violations(params)
-    for p in problems:
-        err_console.print(f"[yellow]warning:[/] {p}")
+    for problem in tables.violations:
+        say(f"warning: {problem}", err=True, style="yellow")
     s = Table(title="Stationary tracking error per stage count n")
     s.add_column("n", justify="right")
     s.add_column("bound (α/β)^n ‖r̃*‖", justify="right")
     s.add_column("lem4 ‖r̄*1 − x^{n,*}‖", justify="right")
     s.add_column("lem4 x^{n,*}")
-    x_all = th_mod.lemma4(params, max(ns))
-    for n in ns:
-        x_n = x_all[n - 1]
-        err = float(((x_n - r_star.mean()) ** 2).sum() ** 0.5)
+    for row in tables.rows:
+        x_n = row.last_stage
         shown = ", ".join(_fmt(v, 5) for v in x_n[:8]) + (" …" if len(x_n) > 8 else "")
-        s.add_row(str(n), _fmt(th_mod.bound(th, r_star, n)), _fmt(err), shown)
+        s.add_row(str(row.n), _fmt(row.bound), _fmt(row.lemma4_error), shown)
     out_console.print(s)
 
 
-@app.command()
+@app.command(cls=_RerunCommand)
 def simulate(
     config_path: ConfigArg = None,
     sets: SetOpt = None,
@@ -148,13 +261,13 @@ def simulate(
     mode: Annotated[
         str | None, typer.Option(help="full | naive | no-kf | no-predictor.", show_default=False)
     ] = None,
-    all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
+    all_stages: AllStagesOpt = False,
     engine: Annotated[
         str | None,
         typer.Option(help="numba | numpy | auto (numba when it imports).", show_default=False),
     ] = None,
-    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    out: OutOpt = None,
+    overwrite: OverwriteOpt = False,
     rerun: RerunOpt = "off",
     allow_inadmissible: AllowOpt = False,
 ) -> None:
@@ -162,10 +275,8 @@ def simulate(
 
     ``--rerun`` streams trial 0 to the dashboard (its stages too with ``--all-stages``).
     """
-    from dat_runtime import results
-    from dat_runtime.core import theory as th_mod
-    from dat_runtime.core.params import Mode
-    from dat_runtime.sim import simulate as run_sim
+    # lazy: the simulator's SciPy and numba load only for the command that simulates
+    from dat_runtime.app import simulate as simulate_app
 
     cfg = _load(
         config_path,
@@ -175,104 +286,20 @@ def simulate(
             "run.steps": steps,
             "run.seed": seed,
             "algorithm.stages": stages,
-            "simulate.mode": f'"{mode}"' if mode else None,
-            "simulate.engine": f'"{engine}"' if engine else None,
+            "simulate.mode": _text(mode),
+            "simulate.engine": _text(engine),
+            "algorithm.allow_inadmissible": _allow(allow_inadmissible),
         },
     )
-    params = config.resolve(cfg, allow_inadmissible=allow_inadmissible)
-    from dat_runtime.dashboard.sink import parse_target
-
-    target = parse_target(rerun)
-    out = out or Path("results") / time.strftime("simulate-%Y%m%d-%H%M%S")
-    results.prepare_dir(out, overwrite)
-    m_trials, t_steps, run_seed = cfg.simulate.trials, cfg.run.steps, cfg.run.seed
-    sim_mode = Mode(cfg.simulate.mode)
-    th = th_mod.analyse(params)
-
-    t0 = time.perf_counter()
-    with Progress(
-        TextColumn("simulating"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} steps"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=err_console,
-        transient=True,
-    ) as bar:
-        task = bar.add_task("sim", total=t_steps)
-        res = run_sim(
-            params,
-            trials=m_trials,
-            steps=t_steps,
-            seed=run_seed,
-            mode=sim_mode,
-            all_stages=all_stages,
-            engine=cfg.simulate.engine,
-            progress=lambda k: bar.update(task, completed=k),
-        )
-    elapsed = time.perf_counter() - t0
-    final = results.final_figures(params, th, res.x[-1], res.r[-1], t_steps - 1)
-    results.write(
-        out,
-        config=cfg.model_dump(mode="json"),
-        params=params,
-        th=th,
-        final=final,
-        source={
-            "source": "simulate",
-            "mode": sim_mode.value,
-            "trials": m_trials,
-            "steps": t_steps,
-            "seed": run_seed,
-        },
-        x=res.x,
-        r=res.r,
-        r_hat=res.r_hat,
-        stages=res.stages,
+    simulate_app.simulate(
+        cfg,
+        config.resolve(cfg),
+        out=out,
+        overwrite=overwrite,
+        all_stages=all_stages,
+        rerun=rerun,
+        report=_Terminal(),
     )
-    _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
-    if target.kind != "off":
-        from dat_runtime.runtime.process import on_signals
-
-        on_signals()  # SIGTERM too must stop a served viewer
-        sink = _open_sink(params, th, final, target)
-        try:
-            sink.log_steps(
-                np.arange(t_steps),
-                res.x[:, 0],
-                res.r[:, 0],
-                res.r_hat[:, 0],
-                None if res.stages is None else res.stages[:, 0],
-            )
-            sink.close()
-            _keep_serving(sink)
-        finally:
-            sink.stop_viewer()
-
-
-def _open_sink(params: Any, th: Any, final: Any, target: Any) -> Any:
-    from dat_runtime.dashboard.sink import RerunSink
-
-    sink = RerunSink(params, th.ratio**params.stages, final.lemma4_error, target)
-    if sink.url:
-        err_console.print(f"rerun: open {sink.url}", markup=False, highlight=False)
-    return sink
-
-
-def _keep_serving(sink: Any) -> None:
-    """With ``--rerun serve`` the viewer runs until Ctrl-C (or SIGTERM), then stops."""
-    from dat_runtime.runtime.process import Stopped
-
-    viewer = getattr(sink, "_viewer", None)
-    if viewer is None:
-        return
-    err_console.print(f"rerun: serving {sink.url} — Ctrl-C to stop", markup=False, highlight=False)
-    try:
-        viewer.wait()
-    except (KeyboardInterrupt, Stopped):
-        pass
-    finally:
-        sink.stop_viewer()
 
 
 ConnectOpt = Annotated[
@@ -331,9 +358,7 @@ def _settings(ctx: typer.Context, cls: type) -> Any:
     return settings.load(cls, given)
 
 
-def _network(s: Any, mode: str | None):
-    from dat_runtime.runtime.process import Network
-
+def _network(s: Any, mode: str | None) -> Network:
     return Network(
         mode=mode,
         listen=s.listen,
@@ -404,9 +429,6 @@ def agent(
 
     Every option can also be set as DAT_<OPTION> (DAT_ID, DAT_CONNECT, ...; see the README).
     """
-    from dat_runtime.runtime.agent_exec import exec_agent
-    from dat_runtime.runtime.process import AgentPlan, AgentSpec, Stopped, on_signals
-
     on_signals(die_with_parent=announce)
     try:
         s = _settings(ctx, settings.AgentSettings)
@@ -462,24 +484,12 @@ def monitor(
 
     Every option can also be set as DAT_<OPTION> (DAT_OUT, DAT_RERUN, ...; see the README).
     """
-    from dat_runtime import results
-    from dat_runtime.dashboard.sink import parse_target
-    from dat_runtime.runtime.process import monitor_main, on_signals
-
     on_signals(die_with_parent=announce)
     s = _settings(ctx, settings.MonitorSettings)
     cfg = _load(s.config, list(s.sets), {})
     params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
     target = parse_target(s.rerun)
-    out = s.out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
-    results.prepare_dir(out, s.overwrite or s.resume)
-    from dat_runtime.runtime import journal
-
-    if (out / journal.NAME).exists() and not (s.overwrite or s.resume):
-        raise ConfigError(
-            f"--out {out}: holds a monitor's journal; pass --resume to continue that run or "
-            "--overwrite to start afresh"
-        )
+    out = monitor_app.prepare_out(s.out, overwrite=s.overwrite, resume=s.resume)
     asm, complete = monitor_main(
         cfg,
         params,
@@ -495,13 +505,12 @@ def monitor(
         heartbeat_s=s.heartbeat_s,
     )
     if not complete:
-        err_console.print(
+        say(
             f"monitor: incomplete run, {asm.missing()} (step, agent) records missing "
             f"({asm.missing_ranges()})",
-            markup=False,
-            highlight=False,
+            err=True,
         )
-    err_console.print(f"monitor: results written to {out}/", markup=False, highlight=False)
+    say(f"monitor: results written to {out}/", err=True)
 
 
 @app.command()
@@ -519,8 +528,6 @@ def router(
     It listens on --listen, else the Zenoh config file's endpoints, else tcp/127.0.0.1:7447.
     Every option can also be set as DAT_<OPTION> (DAT_LISTEN, ...; see the README).
     """
-    from dat_runtime.runtime.process import on_signals, router_main
-
     on_signals(die_with_parent=announce)
     s = _settings(ctx, settings.RouterSettings)
     router_main(
@@ -540,22 +547,18 @@ def health(
     The process writes it from its main loop (--heartbeat), so a fresh file means the loop is
     advancing: a container HEALTHCHECK or a Kubernetes probe.
     """
-    from dat_runtime.runtime.health import check
-
     where = path or os.environ.get("DAT_HEARTBEAT")
     if not where:
-        raise DatError("health: no heartbeat file: give PATH or set DAT_HEARTBEAT")
+        raise ConfigError("HEARTBEAT_FILE: none given: give the path or set DAT_HEARTBEAT")
     state = check(where)
-    (out_console if state.healthy else err_console).print(
-        ("healthy: " if state.healthy else "unhealthy: ") + state.message,
-        markup=False,
-        highlight=False,
-    )
-    if not state.healthy:
+    if state.healthy:
+        say(f"healthy: {state.message}")
+    else:
+        say(f"unhealthy: {state.message}", err=True)
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(cls=_RerunCommand)
 def run(
     config_path: ConfigArg = None,
     sets: SetOpt = None,
@@ -566,9 +569,9 @@ def run(
         str | None, typer.Option(help="lockstep | realtime.", show_default=False)
     ] = None,
     period_ms: Annotated[float | None, typer.Option(help="Realtime step period.")] = None,
-    all_stages: Annotated[bool, typer.Option(help="Record every stage in the trace.")] = False,
-    out: Annotated[Path | None, typer.Option(help="Results directory.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace results already in --out.")] = False,
+    all_stages: AllStagesOpt = False,
+    out: OutOpt = None,
+    overwrite: OverwriteOpt = False,
     rerun: RerunOpt = "off",
     connect: Annotated[
         list[str] | None,
@@ -597,11 +600,6 @@ def run(
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
-    from dat_runtime import results
-    from dat_runtime.runtime.launcher import check_policy, launch
-    from dat_runtime.runtime.process import Stopped, on_signals
-
-    on_signals()
     cfg = _load(
         config_path,
         sets,
@@ -609,96 +607,28 @@ def run(
             "run.steps": steps,
             "run.seed": seed,
             "algorithm.stages": stages,
-            "runtime.clock": f'"{clock}"' if clock else None,
+            "runtime.clock": _text(clock),
             "runtime.period_ms": period_ms,
+            "algorithm.allow_inadmissible": _allow(allow_inadmissible),
         },
     )
-    if allow_inadmissible:
-        cfg = config.from_dict(
-            {
-                **cfg.model_dump(mode="json"),
-                "algorithm": {**cfg.algorithm.model_dump(), "allow_inadmissible": True},
-            }
-        )
-    params = config.resolve(cfg)
-    from dat_runtime.dashboard.sink import parse_target
-
-    parse_target(rerun)  # refuse a bad --rerun before anything starts
-    check_policy(restart, max_restarts)
-    out = out or Path("results") / time.strftime("run-%Y%m%d-%H%M%S")
-    results.prepare_dir(out, overwrite)
     try:
-        res = launch(
+        run_app.run(
             cfg,
-            params,
-            out,
+            config.resolve(cfg),
+            out=out,
+            overwrite=overwrite,
             all_stages=all_stages,
-            connect=connect,
             rerun=rerun,
+            connect=connect,
             security_dir=security_dir,
             restart=restart,
             max_restarts=max_restarts,
+            report=_Terminal(),
         )
     except Stopped as why:
-        err_console.print(
-            f"stopped ({why}); every agent and the monitor were shut down",
-            markup=False,
-            highlight=False,
-        )
+        say(f"stopped ({why}); every agent and the monitor were shut down", err=True)
         sys.exit(130)
-    summary = results.read_summary(out)
-    from dat_runtime.results import Final
-
-    final = Final(
-        **summary["final"]
-        | {k: (float("nan") if v is None else v) for k, v in summary["final"].items()}
-    )
-    _print_summary(
-        final, params, f"run ({cfg.runtime.clock})", 1, cfg.run.steps, res.elapsed_s, out
-    )
-    net = summary["network"]["per_agent"]
-    out_console.print(
-        f"network: injected drops {sum(net['injected_drops'])}, lost {sum(net['lost'])}, "
-        f"late {sum(net['late'])}, invalid {sum(net['invalid'])}; "
-        f"missing telemetry {summary['network']['missing_telemetry']}",
-        markup=False,
-        highlight=False,
-    )
-    rec = summary.get("recovery", {})
-    if res.monitor_restarts:
-        out_console.print(
-            f"monitor: restarted {res.monitor_restarts} time(s); (step, agent) records "
-            f"replayed from its journal {rec.get('records_from_journal')}, recovered from the "
-            f"agents' telemetry caches {rec.get('records_recovered')}",
-            markup=False,
-            highlight=False,
-        )
-
-    _print_faults(summary.get("faults"))
-
-
-def _print_faults(faults: dict | None) -> None:
-    """The launcher's fault summary: agent processes that failed, restarts, rejoins."""
-    if not faults or not faults["agent_failures"]:
-        return
-    t = Table(
-        title=f"faults: {faults['agent_failures']} agent failures, "
-        f"{faults['agent_failures_survived']} survived (restart {faults['restart_policy']})"
-    )
-    cols = ("agent", "exit statuses", "restarts", "rejoined at", "finished", "seen gone/back")
-    for col in cols:
-        t.add_column(col, justify="right")
-    for a in faults["per_agent"]:
-        if a["failures"]:
-            t.add_row(
-                str(a["agent"]),
-                ", ".join(map(str, a["exit_statuses"])),
-                str(a["restarts"]),
-                "" if a["rejoined_at"] is None else f"step {a['rejoined_at']}",
-                "yes" if a["finished"] else "no",
-                f"{a['neighbours_saw_gone']}/{a['neighbours_saw_back']}",
-            )
-    out_console.print(t)
 
 
 security_app = typer.Typer(
@@ -745,6 +675,7 @@ def security_init(
 ) -> None:
     """A CA, a certificate per agent, the monitor and the router, and their Zenoh configs:
     mTLS, and an access-control policy under which agent i publishes only on its own keys."""
+    # lazy: cryptography loads only for the command that writes certificates
     from dat_runtime import security
 
     written = security.init(
@@ -757,13 +688,11 @@ def security_init(
         days=days,
         overwrite=overwrite,
     )
-    out_console.print(
+    say(
         f"wrote {len(written)} files to {out.resolve()}/: start the router with "
         f"`dat-runtime router --zenoh-config {out}/router.json5`, then "
         f"`dat-runtime run --security-dir {out}` (or each process with its own "
-        f"--zenoh-config); keep ca-key.pem offline",
-        markup=False,
-        highlight=False,
+        f"--zenoh-config); keep ca-key.pem offline"
     )
 
 
@@ -773,20 +702,19 @@ def plot(
     out: Annotated[Path, typer.Option(help="Directory for the PNG figures.")] = Path("figures"),
 ) -> None:
     """PNG figures after the paper's Figs. 6-4 (naive), 6-5 (error) and 6-6 (error against δ)."""
-    from dat_runtime.dashboard.plots import plot as make_plots
-
     if out.exists() and not out.is_dir():
-        raise DatError(f"--out {out}: exists and is not a directory")
+        raise ConfigError(f"--out {out}: exists and is not a directory")
     for path in make_plots(list(dirs), out):
-        out_console.print(f"wrote {path}", markup=False, highlight=False)
+        say(f"wrote {path}")
 
 
-def _print_summary(
-    final: Any, params: Any, mode: str, trials: int, steps: int, elapsed: float, out: Path
-) -> None:
+def _print_summary(summary: Summary) -> None:
+    """The final figures; for a networked run also its network totals, the monitor's restarts
+    and the agents' faults."""
+    final, params = summary.final, summary.params
     t = Table(
-        title=f"{mode}: N={params.n_agents}, n={params.stages}, τ={params.tau}, "
-        f"M={trials} trials, T={steps} steps ({elapsed:.2f} s)"
+        title=f"{summary.mode}: N={params.n_agents}, n={params.stages}, τ={params.tau}, "
+        f"M={summary.trials} trials, T={summary.steps} steps ({summary.elapsed_s:.2f} s)"
     )
     t.add_column("figure at the last step")
     t.add_column("value", justify="right")
@@ -800,26 +728,94 @@ def _print_summary(
     t.add_row("δ(k) = (α/β)^n ‖r̃(k)‖ (mean)", _fmt(final.delta), "")
     t.add_row("max_i |mean x_i^n − x_i^{n,*}| / SE", _fmt(final.max_lemma4_z, 3), "")
     out_console.print(t)
-    if trials == 1:
-        out_console.print(
+    if summary.trials == 1:
+        say(
             "one trial: the expectation of eq3-5 is that run's own error, noise included; "
-            "`dat-runtime simulate --trials M` estimates it (and its standard error) over M runs",
-            markup=False,
-            highlight=False,
+            "`dat-runtime simulate --trials M` estimates it (and its standard error) over M runs"
         )
-    out_console.print(f"results written to {out}/ (summary.json, trace.parquet)")
+    say(f"results written to {summary.out}/ (summary.json, trace.parquet)")
+    net = summary.network
+    if net is not None:
+        say(
+            f"network: injected drops {net.injected_drops}, lost {net.lost}, late {net.late}, "
+            f"invalid {net.invalid}; missing telemetry {net.missing_telemetry}"
+        )
+    if summary.monitor_restarts:
+        rec = summary.recovery
+        say(
+            f"monitor: restarted {summary.monitor_restarts} time(s); (step, agent) records "
+            f"replayed from its journal {rec.get('records_from_journal')}, recovered from the "
+            f"agents' telemetry caches {rec.get('records_recovered')}"
+        )
+    _print_faults(summary.faults)
+
+
+def _print_faults(faults: dict | None) -> None:
+    """The launcher's fault summary: agent processes that failed, restarts, rejoins."""
+    if not faults or not faults["agent_failures"]:
+        return
+    t = Table(
+        title=f"faults: {faults['agent_failures']} agent failures, "
+        f"{faults['agent_failures_survived']} survived (restart {faults['restart_policy']})"
+    )
+    cols = ("agent", "exit statuses", "restarts", "rejoined at", "finished", "seen gone/back")
+    for col in cols:
+        t.add_column(col, justify="right")
+    for a in faults["per_agent"]:
+        if a["failures"]:
+            t.add_row(
+                str(a["agent"]),
+                ", ".join(map(str, a["exit_statuses"])),
+                str(a["restarts"]),
+                "" if a["rejoined_at"] is None else f"step {a['rejoined_at']}",
+                "yes" if a["finished"] else "no",
+                f"{a['neighbours_saw_gone']}/{a['neighbours_saw_back']}",
+            )
+    out_console.print(t)
+
+
+def _is(err: BaseException, name: str) -> bool:
+    """Whether ``err`` is click's exception class ``name`` (typer may bundle its own click, so
+    the class is matched by name, as typer itself does)."""
+    return any(c.__name__ == name for c in type(err).__mro__)
+
+
+def usage_line(err: Exception) -> str:
+    """A click usage error as ``<field>: <reason>``: the option or argument and what is wrong,
+    then where the command's help is."""
+    ctx = getattr(err, "ctx", None)
+    where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+    param = getattr(err, "param", None)
+    if _is(err, "BadParameter") and param is not None:
+        field = param.opts[0] if param.param_type_name == "option" else param.human_readable_name
+        reason = "missing" if _is(err, "MissingParameter") else err.message
+        return f"{field}: {reason}{where}"
+    if _is(err, "NoSuchOption"):
+        maybe = err.possibilities
+        hint = f"; did you mean {' or '.join(sorted(maybe))}?" if maybe else ""
+        return f"{err.option_name}: No such option{hint}{where}"
+    command = ctx.info_name if ctx is not None else "dat-runtime"
+    return f"{command}: {err.format_message()}{where}"
 
 
 def main() -> None:
-    """Entry point: usage errors are typer's (exit 2); our own errors print one line, exit 2."""
+    """Entry point: every usage error and every error of ours prints one line and exits 2."""
     try:
-        app()
+        code = app(standalone_mode=False)
     except DatError as err:
         sys.stderr.write(f"error: {err}\n")
         sys.exit(2)
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         sys.exit(130)
+    except Exception as err:
+        if _is(err, "NoArgsIsHelpError"):  # the help has been printed
+            sys.exit(2)
+        if not _is(err, "UsageError"):
+            raise
+        sys.stderr.write(f"error: {usage_line(err)}\n")
+        sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

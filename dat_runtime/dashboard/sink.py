@@ -362,6 +362,11 @@ class RerunSink:
             except RuntimeError:
                 pass
 
+    def wait_viewer(self) -> None:
+        """Block until the viewer this sink started (``serve``) exits; return at once if none."""
+        if self._viewer is not None:
+            self._viewer.wait()
+
     def stop_viewer(self) -> None:
         """Stop the viewer this sink started (``serve``), if any."""
         if self._viewer is not None and self._viewer.poll() is None:
