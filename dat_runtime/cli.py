@@ -81,6 +81,7 @@ class _Terminal:
             TimeRemainingColumn(),
             console=err_console,
             transient=True,
+            disable=not err_console.is_terminal,  # a bar is for a person watching
         ) as bar:
             task = bar.add_task("steps", total=total)
             yield lambda done: bar.update(task, completed=done)

@@ -421,9 +421,9 @@ def init(
     - ``days``: validity of the certificates (the CA's: at least ten years).
     """
     if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-        raise ConfigError(f"--agents must be a positive integer, got {n_agents!r}")
+        raise ConfigError(f"--agents {n_agents!r}: must be a positive integer")
     if not 1 <= days <= 3650:
-        raise ConfigError(f"--days must be in [1, 3650], got {days}")
+        raise ConfigError(f"--days {days}: must be in [1, 3650]")
     router = tuple(router) or (_DEFAULT_ROUTER,)
     router_listen = tuple(router_listen) or router
     router_hosts = [_endpoint_host(ep) for ep in router]
@@ -442,7 +442,10 @@ def init(
         raise ConfigError(f"--out {out}: exists and is not a directory")
     if layout.cert(CA).exists() and not overwrite:
         raise ConfigError(f"--out {out}: already holds a CA (ca.pem); pass --overwrite to replace")
-    out.mkdir(parents=True, exist_ok=True, mode=0o700)
+    try:
+        out.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot write there: {err.strerror}") from None
 
     now = dt.datetime.now(dt.UTC)
     ca_cert, ca_key = _make_ca("dat-runtime CA", now, max(3650, days))

@@ -186,3 +186,75 @@ def test_inadmissible_gains_run_with_the_flag(tmp_path: Path) -> None:
 def test_unknown_option_is_a_usage_error() -> None:
     out = cli("simulate", "--trails", "3")
     assert out.returncode == 2 and "No such option" in out.stderr
+
+
+@pytest.mark.parametrize(
+    "form",
+    [
+        ["--rerun", "save", "{}"],  # two words, as typed without quotes
+        ["--rerun", "save {}"],  # one quoted value
+        ["--rerun=save", "{}"],
+    ],
+)
+def test_rerun_save_as_two_words_or_one_writes_the_dashboard(tmp_path: Path, form: list[str]):
+    from dat_runtime.dashboard.sink import read_scalars
+
+    rrd = tmp_path / "dash.rrd"
+    args = [a.format(rrd) for a in form]
+    out = cli("simulate", "--trials", "2", "--steps", "30", *args, "--out", str(tmp_path / "r"))
+    assert out.returncode == 0, out.stderr
+    t = pq.read_table(tmp_path / "r" / "trace.parquet")  # ordered by trial, step, agent
+    assert (t.column("trial").to_numpy()[: 30 * 4] == 0).all()
+    x, r = (t.column(c).to_numpy()[: 30 * 4].reshape(30, 4) for c in ("x", "r"))
+    steps, error_norm = read_scalars(rrd)["/tracking/error_norm"]
+    assert steps.tolist() == list(range(30))
+    expected = np.linalg.norm(x - r.mean(axis=1, keepdims=True), axis=1)
+    np.testing.assert_allclose(error_norm, expected, rtol=1e-12)
+
+
+def test_join_rerun_takes_the_word_after_the_kind_only_when_it_is_the_argument(
+    tmp_path: Path,
+) -> None:
+    from dat_runtime.cli import join_rerun
+
+    cfg = tmp_path / "host"  # an existing file: a CONFIG, never serve's HOST
+    cfg.write_text("")
+    assert join_rerun(["--rerun", "save", "a.rrd", "c.toml"]) == ["--rerun", "save a.rrd", "c.toml"]
+    assert join_rerun(["--rerun", "save a.rrd"]) == ["--rerun", "save a.rrd"]
+    assert join_rerun(["--rerun=connect", "rerun+http://h:9876/proxy"]) == [
+        "--rerun=connect rerun+http://h:9876/proxy"
+    ]
+    assert join_rerun(["--rerun", "serve", "0.0.0.0:9090"]) == ["--rerun", "serve 0.0.0.0:9090"]
+    assert join_rerun(["--rerun", "serve", "c.toml"]) == ["--rerun", "serve", "c.toml"]
+    assert join_rerun(["--rerun", "serve", str(cfg)]) == ["--rerun", "serve", str(cfg)]
+    assert join_rerun(["--rerun", "save", "--out", "d"]) == ["--rerun", "save", "--out", "d"]
+    assert join_rerun(["--", "--rerun", "save", "a.rrd"]) == ["--", "--rerun", "save", "a.rrd"]
+    assert join_rerun(["--rerun", "spawn", "c.toml"]) == ["--rerun", "spawn", "c.toml"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["simulate", "--trials", "x"], "error: --trials: Input should be a valid integer"),
+        (["simulate", "--trails", "3"], "error: --trails: No such option; did you mean --trials?"),
+        (["security", "init", "--out", "/tmp/x"], "error: --agents: missing"),
+        (["simulate", "--rerun", "save", "dash"], "error: --rerun 'save dash': expected off, "),
+        (["theory", "--stages", "0,1"], "error: --stages: stage counts must be >= 1"),
+        (["agent", "--id", "x"], "error: --id 'x': expected an agent index"),
+        (["monitor", "--zenoh-mode", "bad"], "error: --zenoh-mode 'bad': expected peer or client"),
+        (["router", "--heartbeat-s", "0"], "error: --heartbeat-s 0.0: Input should be greater"),
+        (["health"], "error: HEARTBEAT_FILE: none given"),
+        (["plot", "/nonexistent"], "error: /nonexistent: not a results directory"),
+        (["security", "init", "--agents", "0", "--out", "/tmp/x"], "error: --agents 0: must be"),
+        (["security", "init", "--agents", "2", "--out", "/proc/x"], "error: --out /proc/x: cannot"),
+        (["run", "--connect", "bogus"], "error: zenoh config connect/endpoints = ['bogus']"),
+    ],
+)
+def test_every_command_refuses_bad_input_in_one_line(
+    args: list[str], message: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("DAT_HEARTBEAT", raising=False)
+    out = cli(*args)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith(message), out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""

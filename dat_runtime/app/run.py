@@ -10,6 +10,7 @@ from dat_runtime.core.params import Params
 from dat_runtime.dashboard.sink import parse_target
 from dat_runtime.runtime.launcher import check_policy, launch
 from dat_runtime.runtime.process import on_signals
+from dat_runtime.transport.zenoh_transport import make_config
 
 __all__ = ["run"]
 
@@ -35,8 +36,10 @@ def run(
     it started has been shut down.
     """
     on_signals()
-    parse_target(rerun)  # a bad --rerun or --restart is refused before anything starts
+    # a bad --rerun, --restart or --connect is refused before anything starts
+    parse_target(rerun)
     check_policy(restart, max_restarts)
+    make_config(connect=connect or ())
     out = out or default_out("run")
     results.prepare_dir(out, overwrite)
     res = launch(
