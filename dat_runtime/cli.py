@@ -453,7 +453,7 @@ def agent(
     exec_agent(plan)  # validated: the agent itself runs in a lean process (same PID)
 
 
-@app.command()
+@app.command(cls=_RerunCommand)
 def monitor(
     ctx: typer.Context,
     config_path: ConfigArg = None,
@@ -550,7 +550,7 @@ def health(
     """
     where = path or os.environ.get("DAT_HEARTBEAT")
     if not where:
-        raise ConfigError("HEARTBEAT_FILE: none given: give the path or set DAT_HEARTBEAT")
+        raise ConfigError("health: no heartbeat file: give PATH or set DAT_HEARTBEAT")
     state = check(where)
     if state.healthy:
         say(f"healthy: {state.message}")

@@ -243,7 +243,7 @@ def test_join_rerun_takes_the_word_after_the_kind_only_when_it_is_the_argument(
         (["agent", "--id", "x"], "error: --id 'x': expected an agent index"),
         (["monitor", "--zenoh-mode", "bad"], "error: --zenoh-mode 'bad': expected peer or client"),
         (["router", "--heartbeat-s", "0"], "error: --heartbeat-s 0.0: Input should be greater"),
-        (["health"], "error: HEARTBEAT_FILE: none given"),
+        (["health"], "error: health: no heartbeat file: give PATH or set DAT_HEARTBEAT"),
         (["plot", "/nonexistent"], "error: /nonexistent: not a results directory"),
         (["security", "init", "--agents", "0", "--out", "/tmp/x"], "error: --agents 0: must be"),
         (["security", "init", "--agents", "2", "--out", "/proc/x"], "error: --out /proc/x: cannot"),
