@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import tomllib
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -103,10 +105,24 @@ GraphConfig = Annotated[
 Probability = Annotated[float, Field(ge=0, lt=1)]
 
 
+class BurstConfig(_Model):
+    """Gilbert–Elliott bursty loss on the neighbour channels, on top of θ (beyond the paper)."""
+
+    p_good_to_bad: Probability
+    p_bad_to_good: float = Field(gt=0, le=1)
+    loss_good: float = Field(0.0, ge=0, le=1)
+    loss_bad: float = Field(1.0, ge=0, le=1)
+
+
 class NetworkConfig(_Model):
     drop_prob: Probability | list[Probability] = 0.0
     """p_ij (eq3-2): one value for every link, or one per edge in the graph's edge order."""
     drop_model: Literal["per-link", "per-direction"] = "per-link"
+    latency: int = Field(0, ge=0)
+    """Extra neighbour latency d in steps (beyond the paper: a prediction published at step m is
+    used at step m + d).  The fault shim injects it and the simulator models it."""
+    burst: BurstConfig | None = None
+    """Gilbert–Elliott loss on top of θ (beyond the paper), one chain per stream of θ."""
 
 
 class AlgorithmConfig(_Model):
@@ -205,15 +221,6 @@ class RunConfig(_Model):
     seed: int = Field(0, ge=0)
 
 
-class BurstConfig(_Model):
-    """Gilbert–Elliott bursty loss on the neighbour channels, on top of θ (beyond the paper)."""
-
-    p_good_to_bad: Probability
-    p_bad_to_good: float = Field(gt=0, le=1)
-    loss_good: float = Field(0.0, ge=0, le=1)
-    loss_bad: float = Field(1.0, ge=0, le=1)
-
-
 class RuntimeConfig(_Model):
     """The networked runtime (``run``, ``agent``, ``monitor``)."""
 
@@ -235,9 +242,6 @@ class RuntimeConfig(_Model):
     """How long an agent waits for its neighbours (and the monitor) before starting."""
     sensor: Literal["simulated", "external"] = "simulated"
     """external: z_i is read from dat/<run>/agent/<i>/measurement."""
-    latency: int = Field(0, ge=0)
-    """Extra neighbour latency d in steps (beyond the paper: predictions arrive d steps late)."""
-    burst: BurstConfig | None = None
     lease_ms: int = Field(3000, ge=100)
     """Zenoh session lease: a hung process counts as gone after this (too short a lease makes
     busy processes look gone: 1 s was not enough for 32 agents on 2 cores)."""
@@ -319,7 +323,33 @@ def _format_error(err: ValidationError) -> str:
     return f"{loc}: {msg}"
 
 
+# keys that moved: old dotted key -> new one (the old one still works, with a warning)
+MOVED_KEYS = {"runtime.latency": "network.latency", "runtime.burst": "network.burst"}
+
+
+def _move_old_keys(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with every key of :data:`MOVED_KEYS` under its new name (a FutureWarning each);
+    a ConfigError when both the old and the new name are given."""
+    moved = None
+    for old, new in MOVED_KEYS.items():
+        (old_sec, old_key), (new_sec, new_key) = old.split("."), new.split(".")
+        section = data.get(old_sec)
+        if not isinstance(section, dict) or old_key not in section:
+            continue
+        if moved is None:
+            moved = _deepcopy(data)
+        target = moved.setdefault(new_sec, {})
+        if not isinstance(target, dict):
+            continue  # the validation names the malformed section
+        if new_key in target:
+            raise ConfigError(f"{old}: moved to {new}, which is also given; keep only {new}")
+        target[new_key] = moved[old_sec].pop(old_key)
+        warnings.warn(f"{old} is deprecated: use {new}", FutureWarning, stacklevel=3)
+    return data if moved is None else moved
+
+
 def from_dict(data: dict[str, Any]) -> Config:
+    data = _move_old_keys(data)
     try:
         return Config.model_validate(data)
     except ValidationError as err:
@@ -367,6 +397,20 @@ def _parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text  # a bare word: keep it as a string (e.g. drop_model=per-direction)
+
+
+_BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")
+
+
+def parse_value(text: str) -> Any:
+    """A TOML value, or a bare word (``per-direction``) as a string; anything else that is not
+    TOML is refused (ConfigError), e.g. ``[0.1,`` or ``0.1.2``."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if _BARE_WORD.fullmatch(text):
+            return text
+        raise ConfigError(f"{text!r} does not parse as a TOML value") from None
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
@@ -477,6 +521,10 @@ def _schedule(cfg: InputConfig) -> Schedule:
     raise AssertionError(cfg)
 
 
+def _burst(b: BurstConfig) -> tuple[float, float, float, float]:
+    return (b.p_good_to_bad, b.p_bad_to_good, b.loss_good, b.loss_bad)
+
+
 def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
     """Validate the whole configuration against itself and build the core's Params."""
     n, edges = build_edges(cfg.graph)
@@ -532,6 +580,8 @@ def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
         r_hat0=_per_agent(ini.r_hat, n, "init.r_hat"),
         p0=p0,
         r_pred0=_per_agent(ini.r_pred, n, "init.r_pred"),
+        latency=net.latency,
+        burst=None if net.burst is None else _burst(net.burst),
     )
     if not (allow_inadmissible or alg.allow_inadmissible):
         from dat_runtime.core import theory

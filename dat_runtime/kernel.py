@@ -10,7 +10,9 @@ by arithmetic.  These kernels fuse them: :func:`step_rows` does, for each row i 
 4. the state predictor for the next step, x̂(m+2|m+1) (eq4-2) and x̂(m+1+τ|m+1) (eq4-3),
 
 writing the next step's predictions into a second buffer, since step m's are still read by the
-neighbours.  :func:`delivered` draws θ(m) with the same SplitMix64 hash as
+neighbours (or, with a latency of d steps, step m − d's predictions are read from a ring of
+them).  :func:`burst_keep` moves the Gilbert–Elliott chains and ANDs their verdict into θ(m), as
+the fault shim does.  :func:`delivered` draws θ(m) with the same SplitMix64 hash as
 :mod:`dat_runtime.core.rng` (integer arithmetic: bit-identical).  The equations and their order are
 those of the numpy engine, so both agree to rounding (tests hold them to 1e-12).
 
@@ -24,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange, uint64
 
-__all__ = ["delivered", "predict_rows", "step_rows"]
+__all__ = ["burst_keep", "delivered", "predict_rows", "step_rows"]
 
 _GAMMA = uint64(0x9E3779B97F4A7C15)
 _M1 = uint64(0xBF58476D1CE4E5B9)
@@ -46,6 +48,29 @@ def delivered(keys, thresh, step, out):  # pragma: no cover - compiled
     offset = uint64(step) * _GAMMA
     for k in prange(keys.size):
         out[k] = np.int64(_mix(keys[k] + offset) >> uint64(11)) >= thresh[k]
+
+
+@njit(cache=True)
+def burst_keep(k_move, k_loss, bad, probs, step, theta):  # pragma: no cover - compiled
+    """Move every Gilbert–Elliott chain k to ``step`` and AND its verdict into ``theta[k]``.
+
+    As the fault shim's ``BurstChannel.advance``: u = uniform(k_move, step) moves the state (bad
+    stays bad unless u < p_bad_to_good; good turns bad if u < p_good_to_bad), then the message is
+    kept if uniform(k_loss, step) ≥ the new state's loss.  ``probs`` = (p_good_to_bad,
+    p_bad_to_good, loss_good, loss_bad); uniforms are bits53 · 2^−53 (exact, as rng.uniform).
+    """
+    offset = uint64(step) * _GAMMA
+    p_gb = probs[0]
+    p_bg = probs[1]
+    loss_good = probs[2]
+    loss_bad = probs[3]
+    for k in range(bad.size):
+        u = np.float64(_mix(k_move[k] + offset) >> uint64(11)) * _TWO_M53
+        b = (u >= p_bg) if bad[k] else (u < p_gb)
+        bad[k] = b
+        loss = loss_bad if b else loss_good
+        keep = np.float64(_mix(k_loss[k] + offset) >> uint64(11)) * _TWO_M53 >= loss
+        theta[k] = theta[k] and keep
 
 
 @njit(cache=True, inline="always")
@@ -115,7 +140,20 @@ def predict_rows(x, x_hat1, applied, ahead, k_x, out):  # pragma: no cover - com
 
 @njit(cache=True, parallel=True)
 def step_rows(
-    step, links, theta, gains, flags, noise_key, model, state, inputs, seen, plant, x_cur, x_next
+    step,
+    links,
+    theta,
+    gains,
+    flags,
+    noise_key,
+    model,
+    state,
+    inputs,
+    seen,
+    plant,
+    x_cur,
+    x_nb,
+    x_next,
 ):  # pragma: no cover - compiled
     """Step m of every row; see the module docstring.
 
@@ -126,7 +164,8 @@ def step_rows(
     ``plant`` = (x, x̂(m+1|m), buf, ahead, head): ``buf`` (τ, rows, n) is the delay line with u(m) in
     slot ``head`` and ``ahead`` its look-ahead sum; with τ = 0, a (1, rows, n) buffer and head −1:
     the decision is applied at once.  ``x_cur`` holds step m's predictions x̂(m+τ|m) (x(m) without
-    a predictor); step m+1's are written into ``x_next``.
+    a predictor); ``x_nb`` those the neighbours' messages carry (``x_cur`` itself, or step m − d's
+    with a latency of d steps); step m+1's are written into ``x_next``.
     """
     row_ptr = links[0]
     senders = links[1]
@@ -162,7 +201,7 @@ def step_rows(
             degree += w
             j = senders[e]
             for s in range(n):
-                x_next[i, s] += w * x_cur[j, s]
+                x_next[i, s] += w * x_nb[j, s]
         for s in range(n):
             prev = r_out if s == 0 else x_cur[i, s - 1]
             cons = degree * x_cur[i, s] - x_next[i, s]

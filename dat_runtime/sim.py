@@ -9,6 +9,12 @@ ever formed.
 The per-step order and every equation are those of :class:`dat_runtime.core.agent.AgentCore`
 (DESIGN §2); the drop and noise draws are the same counter-based values (DESIGN §3), so trial 0 of a
 run equals the per-agent network with the same seed.
+
+Beyond the paper, the simulator models what the fault shim can inject on top of θ
+(:mod:`dat_runtime.transport.shim`, docs/beyond-the-paper.md) with the shim's own draws: a
+neighbour latency of d steps (row i decides from its own x̂_i(m) and the delivered x̂_j(m − d),
+none before step d) and Gilbert–Elliott bursts (a two-state chain per θ stream, keyed on
+``Channel.BURST_STATE`` as the shim's, ANDed with θ).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from dat_runtime.core import drops
+from dat_runtime.core import drops, rng
 from dat_runtime.core.algorithm import decide, predict_reference, predict_state
 from dat_runtime.core.delay import DelayLine
 from dat_runtime.core.kalman import kalman_step
@@ -51,23 +57,69 @@ class SimResult:
     r_hat: NDArray[np.float64] | None  # reference estimate used at step k
     stages: NDArray[np.float64] | None
     final_x: NDArray[np.float64]  # (M, N, n) x(T)
+    final_r: NDArray[np.float64]  # (M, N) r(T), the true reference at the same step
 
 
-def _drop_streams(params: Params, trials: int, seed: int) -> tuple[NDArray, NDArray, bool]:
-    """The θ streams of every trial, shape (trials, K), and their thresholds (K,).
+def _stream_ends(params: Params) -> tuple[NDArray[np.int64], NDArray[np.int64], bool]:
+    """The (receiver, sender) of each θ stream, and whether the model is per-link.
 
     Per-link: one stream per edge e (K = |E|), read by both directions.  Per-direction: stream e
     is edge e's receiver edges[e, 0] hearing edges[e, 1], stream |E| + e the reverse (K = 2|E|).
-    The third value says whether the model is per-link.
     """
-    edges, tt = params.edges, np.arange(trials)[:, None]
+    edges = params.edges
     if params.drop_model == "per-link":
-        keys = drops.link_keys(seed, tt, edges[None, :, 0], edges[None, :, 1], "per-link")
-        return keys, drops.threshold(params.drop_prob), True
+        return edges[:, 0], edges[:, 1], True
     receivers = np.concatenate([edges[:, 0], edges[:, 1]])
     senders = np.concatenate([edges[:, 1], edges[:, 0]])
-    keys = drops.link_keys(seed, tt, receivers[None, :], senders[None, :], "per-direction")
-    return keys, drops.threshold(np.concatenate([params.drop_prob] * 2)), False
+    return receivers, senders, False
+
+
+def _drop_streams(
+    params: Params, trials: int, seed: int, first_trial: int = 0
+) -> tuple[NDArray, NDArray, bool]:
+    """The θ streams of trials ``first_trial …``, shape (trials, K), and their thresholds (K,);
+    the third value says whether the model is per-link (see :func:`_stream_ends`)."""
+    tt = np.arange(first_trial, first_trial + trials)[:, None]
+    receivers, senders, per_link = _stream_ends(params)
+    keys = drops.link_keys(seed, tt, receivers[None, :], senders[None, :], params.drop_model)
+    p = params.drop_prob if per_link else np.concatenate([params.drop_prob] * 2)
+    return keys, drops.threshold(p), per_link
+
+
+def _burst_streams(
+    params: Params, trials: int, seed: int, first_trial: int = 0
+) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
+    """Keys of the Gilbert–Elliott chains of every θ stream, shape (trials, K) each: the state
+    move and the loss draw, keyed as the fault shim's ``BurstChannel`` (one chain per undirected
+    link per-link, per direction otherwise), so both see the same chain."""
+    tt = np.arange(first_trial, first_trial + trials)[:, None]
+    receivers, senders, per_link = _stream_ends(params)
+    model_id = 0 if per_link else 1
+    a, b = receivers[None, :], senders[None, :]  # per-link: edges have i < j, i.e. (min, max)
+    ch = rng.Channel.BURST_STATE
+    return (
+        rng.stream_key(seed, tt, ch, model_id, a, b, 0),
+        rng.stream_key(seed, tt, ch, model_id, a, b, 1),
+    )
+
+
+class _Bursts:
+    """The Gilbert–Elliott state of every θ stream, advanced one step at a time (numpy engine);
+    the rule of the shim's ``BurstChannel.advance``: move the state, then draw the loss."""
+
+    def __init__(self, params: Params, trials: int, seed: int, first_trial: int) -> None:
+        assert params.burst is not None
+        k_move, k_loss = _burst_streams(params, trials, seed, first_trial)
+        self.k_move, self.k_loss = k_move.ravel(), k_loss.ravel()
+        self.p_gb, self.p_bg, self.loss_good, self.loss_bad = params.burst
+        self.bad = np.zeros(self.k_move.shape, dtype=bool)  # good before step 0
+
+    def kept(self, m: int) -> NDArray[np.bool_]:
+        """Move every chain to step m; True where the burst channel keeps the message."""
+        u = rng.uniform(self.k_move, m)
+        self.bad = np.where(self.bad, u >= self.p_bg, u < self.p_gb)
+        loss = np.where(self.bad, self.loss_bad, self.loss_good)
+        return rng.uniform(self.k_loss, m) >= loss
 
 
 class _DeliveredLaplacian:
@@ -77,7 +129,7 @@ class _DeliveredLaplacian:
     L̃(m) x̂ = Σ_j θ_ij a_ij (x̂_i − x̂_j) in one sparse product.  Only delivered links are stored.
     """
 
-    def __init__(self, params: Params, trials: int, seed: int) -> None:
+    def __init__(self, params: Params, trials: int, seed: int, first_trial: int = 0) -> None:
         n, edges = params.n_agents, params.edges
         n_edges = len(edges)
         e_idx = np.arange(n_edges)
@@ -99,7 +151,11 @@ class _DeliveredLaplacian:
         self._row_start = (row_start[None, :] + (t * width)[:, None]).ravel()
         self._shape = (trials * n, trials * n)
         self._idx = idx
-        self._keys, self._thresh, per_link = _drop_streams(params, trials, seed)
+        self._keys, self._thresh, per_link = _drop_streams(params, trials, seed, first_trial)
+        self._latency = params.latency
+        self._bursts = (
+            _Bursts(params, trials, seed, first_trial) if params.burst is not None else None
+        )
         # both directions of a link share one draw per-link: entry (t, i <- j) reads edge {i, j}
         source, per_trial = (edge, n_edges) if per_link else (direction, 2 * n_edges)
         # where each stored entry reads its θ; diagonal slots read a constant True at the end
@@ -109,8 +165,13 @@ class _DeliveredLaplacian:
         self._minus_ones = np.full(trials * width, -1.0)
 
     def at(self, m: int) -> sp.csr_matrix:
-        """L̃(m) for step m (a pure function of m)."""
+        """L̃(m) for step m: a pure function of m without bursts; with them, the steps must be
+        taken in order (the chains move one step per call)."""
         theta = drops.delivered_at(self._keys, self._thresh, m).ravel()
+        if self._bursts is not None:
+            theta &= self._bursts.kept(m)
+        if m < self._latency:  # nothing published d steps before: no neighbour's value yet
+            theta[:] = False
         mask = np.take(np.append(theta, True), self._take)
         indices = np.compress(mask, self._indices)
         counts = np.add.reduceat(mask.view(np.uint8), self._row_start, dtype=self._idx)
@@ -124,12 +185,14 @@ class _DeliveredLaplacian:
 class _State:
     """What every engine starts from: the per-row arrays of the configured initial conditions."""
 
-    def __init__(self, params: Params, trials: int, seed: int, mode: Mode) -> None:
+    def __init__(
+        self, params: Params, trials: int, seed: int, mode: Mode, first_trial: int = 0
+    ) -> None:
         n_agents = params.n_agents
         self.trials, self.n_agents = trials, n_agents
         self.use_kf = mode.uses_kalman
         self.use_pred = mode.uses_predictor and params.tau > 0
-        trial_of = np.repeat(np.arange(trials), n_agents)
+        trial_of = np.repeat(np.arange(first_trial, first_trial + trials), n_agents)
         agent_of = np.tile(np.arange(n_agents), trials)
 
         def per_row(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -151,11 +214,15 @@ class _NumpyEngine:
     delivered links L̃(m+1) and noise while this one computes step m (numpy releases the GIL).
     """
 
-    def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
+    def __init__(
+        self, params: Params, trials: int, seed: int, st: _State, first_trial: int = 0
+    ) -> None:
         self.params, self.st = params, st
         self.line = DelayLine(params.tau, st.x.shape) if params.tau > 0 else None
-        self.laplacian = _DeliveredLaplacian(params, trials, seed)
+        self.laplacian = _DeliveredLaplacian(params, trials, seed, first_trial)
         self.x_out = np.empty_like(st.x)
+        # latency d: the predictions of the last d + 1 steps, oldest first (step m − d's in front)
+        self.history = [np.zeros_like(st.x) for _ in range(params.latency + 1)]
         self.u_new = np.empty_like(st.x)
         self.pool = ThreadPoolExecutor(max_workers=1)
         self.upcoming = self.pool.submit(self._draws, 0)
@@ -200,7 +267,18 @@ class _NumpyEngine:
             np.add(st.x_hat1, line.ahead_sum, out=self.x_out)  # eq4-3: x̂(m+τ|m)
         else:
             np.copyto(self.x_out, st.x)
-        cons = self.lap @ self.x_out  # Σ_j θ_ij a_ij (x̂_i − x̂_j)
+        if p.latency == 0:
+            cons = self.lap @ self.x_out  # Σ_j θ_ij a_ij (x̂_i − x̂_j)
+        else:
+            # Σ_j θ_ij a_ij (x̂_i(m) − x̂_j(m − d)) = L̃ x̂(m − d) + d̃_i (x̂_i(m) − x̂_i(m − d)),
+            # d̃_i the delivered degree (each row's diagonal slot is stored first)
+            newest = self.history.pop(0)
+            np.copyto(newest, self.x_out)
+            self.history.append(newest)
+            stale = self.history[0]
+            degree = self.lap.data[self.lap.indptr[:-1]]
+            cons = self.lap @ stale
+            cons += degree[:, None] * (self.x_out - stale)
         decide(self.x_out, self.r_out, cons, p.eps, p.alpha, out=self.u_new)
         if line is None:
             st.x += self.u_new
@@ -217,7 +295,9 @@ class _NumbaEngine:
     """The same step compiled (:mod:`dat_runtime.kernel`): θ(m) drawn, then one pass over the rows
     doing the reference side, the consensus, the plant and the next step's predictor."""
 
-    def __init__(self, params: Params, trials: int, seed: int, st: _State) -> None:
+    def __init__(
+        self, params: Params, trials: int, seed: int, st: _State, first_trial: int = 0
+    ) -> None:
         import numba
 
         from dat_runtime import kernel
@@ -231,7 +311,8 @@ class _NumbaEngine:
         receivers = np.concatenate([edges[:, 0], edges[:, 1]])
         senders = np.concatenate([edges[:, 1], edges[:, 0]])
         tt = np.arange(trials)[:, None]
-        keys, thresh, per_link = _drop_streams(params, trials, seed)  # as _DeliveredLaplacian's
+        # as _DeliveredLaplacian's
+        keys, thresh, per_link = _drop_streams(params, trials, seed, first_trial)
         if per_link:
             source, per_trial = np.concatenate([e_idx, e_idx]), n_edges
         else:
@@ -246,6 +327,15 @@ class _NumbaEngine:
         self.thresh = np.tile(np.broadcast_to(thresh, (per_trial,)), trials).astype(np.int64)
         self.theta = np.empty(self.keys.size, dtype=np.bool_)
         self.links = (self.row_ptr, self.senders, self.theta_of)
+        self.bursts = None
+        if params.burst is not None:
+            k_move, k_loss = _burst_streams(params, trials, seed, first_trial)
+            self.bursts = (
+                np.ascontiguousarray(k_move.ravel()),
+                np.ascontiguousarray(k_loss.ravel()),
+                np.zeros(self.keys.size, dtype=np.bool_),  # the chains' states: good at first
+                np.asarray(params.burst, dtype=np.float64),
+            )
         self.noise_key, sd_v, sd_w = st.ref.noise_parameters()
         self.model = (st.h, st.phi, st.psi, sd_v, sd_w)
         self.r_out = np.empty(st.x.shape[0])
@@ -253,18 +343,19 @@ class _NumbaEngine:
         self.buf = np.zeros((max(tau, 1), *st.x.shape))  # the delay line, u(m) in slot head
         self.ahead = np.zeros(st.x.shape)
         self.head = 0 if tau > 0 else -1
-        self.x_cur = np.empty_like(st.x)
-        self.x_next = np.empty_like(st.x)
+        # the predictions of steps m − d … m + 1 in a ring (step k's in slot k mod (d + 2)):
+        # step m reads its own of m and its neighbours' of m − d, and writes m + 1's
+        self.latency = params.latency
+        self.hist = np.zeros((self.latency + 2, *st.x.shape))
+        x_cur = self.hist[0]
         if st.use_pred:  # step 0's predictions; later steps' come out of the fused pass
             previous = self._use_threads()
             try:
-                kernel.predict_rows(
-                    st.x, st.x_hat1, self.buf[0], self.ahead, params.k_x, self.x_cur
-                )
+                kernel.predict_rows(st.x, st.x_hat1, self.buf[0], self.ahead, params.k_x, x_cur)
             finally:
                 numba.set_num_threads(previous)
         else:
-            np.copyto(self.x_cur, st.x)
+            np.copyto(x_cur, st.x)
 
     def reference(self, m: int, inputs: tuple[NDArray, NDArray, NDArray], r_seen: NDArray,
                   r_used: NDArray) -> None:  # fmt: skip
@@ -280,18 +371,24 @@ class _NumbaEngine:
 
     def consensus(self, m: int) -> None:
         p, st = self.params, self.st
+        slots = len(self.hist)
+        x_cur, x_next = self.hist[m % slots], self.hist[(m + 1) % slots]
+        x_nb = self.hist[(m - self.latency) % slots]
         previous = self._use_threads()
         try:
             self.kernel.delivered(self.keys, self.thresh, m, self.theta)
+            if self.bursts is not None:
+                self.kernel.burst_keep(*self.bursts, m, self.theta)
+            if m < self.latency:  # nothing published d steps before: no neighbour's value yet
+                self.theta[:] = False
             self.kernel.step_rows(
                 m, self.links, self.theta, (p.eps, p.alpha, p.k_x, p.k_r), (st.use_kf, st.use_pred),
                 self.noise_key, self.model, (st.ref.r, st.r_hat, st.p_kf, st.r_pred1), self.inputs,
                 self.seen, (st.x, st.x_hat1, self.buf, self.ahead,
-                self.head), self.x_cur, self.x_next,
+                self.head), x_cur, x_nb, x_next,
             )  # fmt: skip
         finally:
             self.numba.set_num_threads(previous)
-        self.x_cur, self.x_next = self.x_next, self.x_cur
         if self.head >= 0:
             self.head = (self.head + 1) % len(self.buf)
 
@@ -319,21 +416,29 @@ def simulate(
     all_stages: bool = False,
     engine: Engine = "auto",
     progress: Callable[[int], None] | None = None,
+    first_trial: int = 0,
 ) -> SimResult:
     """Run M = ``trials`` Monte Carlo trials of the algorithm for T = ``steps`` steps.
 
     ``engine``: ``numba`` (compiled, fused passes over the rows), ``numpy`` (array operations) or
     ``auto`` (numba when it imports).  Both compute the same equations in the same order, with the
     same counter-based draws; they agree to rounding.
+
+    The trials are those numbered ``first_trial`` … ``first_trial + trials − 1``: every draw is a
+    pure function of its trial's number and each trial's rows are computed on their own, so trials
+    split over several calls give the same values, bit for bit, as one call.
     """
+    if first_trial < 0:
+        raise ValueError(f"first_trial must be >= 0, got {first_trial}")
     if engine == "auto":
         engine = "numba" if numba_available() else "numpy"
     if engine not in ("numba", "numpy"):
         raise ValueError(f"unknown engine {engine!r} (numba, numpy or auto)")
     n_agents, n, tau = params.n_agents, params.stages, params.tau
     rows = trials * n_agents
-    st = _State(params, trials, seed, mode)
-    eng = (_NumbaEngine if engine == "numba" else _NumpyEngine)(params, trials, seed, st)
+    st = _State(params, trials, seed, mode, first_trial)
+    engine_class = _NumbaEngine if engine == "numba" else _NumpyEngine
+    eng = engine_class(params, trials, seed, st, first_trial)
 
     rec_x = np.empty((steps, rows)) if record else None
     rec_r = np.empty((steps, rows)) if record else None
@@ -375,4 +480,5 @@ def simulate(
         r_hat=shaped(rec_rh),
         stages=shaped(rec_st),
         final_x=st.x.reshape(trials, n_agents, n),
+        final_r=st.ref.r.reshape(trials, n_agents).copy(),
     )

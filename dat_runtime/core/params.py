@@ -59,6 +59,10 @@ class Params:
     r_hat0: NDArray[np.float64]  # Kalman r̂_i(0)
     p0: NDArray[np.float64]  # Kalman p_i(0)
     r_pred0: NDArray[np.float64]  # reference predictor r̂_i(0|−1)
+    # beyond the paper (docs/beyond-the-paper.md): extra neighbour latency d in steps, and the
+    # Gilbert–Elliott loss on top of θ as (p_good_to_bad, p_bad_to_good, loss_good, loss_bad)
+    latency: int = 0
+    burst: tuple[float, float, float, float] | None = None
     _neighbours: list[list[tuple[int, float]]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
