@@ -768,16 +768,59 @@ def security_init(
 
 
 @app.command()
+def sweep(
+    config_path: ConfigArg = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            help="KEY=V1,V2,… (TOML values); the points are the product.",
+            show_default=False,
+        ),
+    ] = None,
+    sets: SetOpt = None,
+    trials: Annotated[int | None, typer.Option(help="Monte Carlo trials M per point.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Steps T.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of every random draw.")] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            help="A Dask scheduler, tcp://HOST:8786 (default: a LocalCluster here).",
+            show_default=False,
+        ),
+    ] = None,
+    trials_per_task: Annotated[
+        int | None, typer.Option(help="Split each point's trials into tasks of this many.")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Sweep directory (resumed if it exists).")] = Path(
+        "results/sweep"
+    ),
+    allow_inadmissible: AllowOpt = False,
+) -> None:
+    """Run a grid of simulations on Dask: DIR/sweep.parquet and DIR/points/<hash>/ (resumable)."""
+    from dat_runtime.sweep import report
+
+    report(config_path, grid or [], sets=sets or [], trials=trials, steps=steps, seed=seed,
+           scheduler=scheduler, trials_per_task=trials_per_task, out=out,
+           allow_inadmissible=allow_inadmissible, console=out_console)  # fmt: skip
+
+
+@app.command()
 def plot(
-    dirs: Annotated[list[Path], typer.Argument(help="Results directories (simulate or run).")],
+    dirs: Annotated[
+        list[Path], typer.Argument(help="Results directories (simulate or run), or one sweep.")
+    ],
     out: Annotated[Path, typer.Option(help="Directory for the PNG figures.")] = Path("figures"),
 ) -> None:
-    """PNG figures after the paper's Figs. 6-4 (naive), 6-5 (error) and 6-6 (error against δ)."""
+    """PNG figures after the paper's Figs. 6-4 (naive), 6-5 (error) and 6-6 (error against δ);
+    for a sweep directory, each swept parameter against the final error."""
     from dat_runtime.dashboard.plots import plot as make_plots
+    from dat_runtime.sweep_plot import is_sweep, plot_sweep
 
     if out.exists() and not out.is_dir():
         raise DatError(f"--out {out}: exists and is not a directory")
-    for path in make_plots(list(dirs), out):
+    sweep_dir = len(dirs) == 1 and is_sweep(dirs[0])
+    for path in plot_sweep(dirs[0], out) if sweep_dir else make_plots(list(dirs), out):
         out_console.print(f"wrote {path}", markup=False, highlight=False)
 
 

@@ -125,6 +125,20 @@ def write(
     stages: NDArray[np.float64] | None = None,
 ) -> None:
     """Write summary.json and trace.parquet from (T, M, N) arrays (``stages``: (T, M, N, n))."""
+    write_summary(out, config=config, params=params, th=th, final=final, source=source)
+    write_trace(out / "trace.parquet", x, r, r_hat, stages)
+
+
+def write_summary(
+    out: Path,
+    *,
+    config: dict[str, Any],
+    params: Params,
+    th: theory.Theory,
+    final: Final,
+    source: dict[str, Any],
+) -> None:
+    """Write summary.json alone (a sweep's point directory holds no trace)."""
     x_star = theory.lemma4(params)[-1]
     summary = {
         "format": "dat-runtime/results",
@@ -148,7 +162,6 @@ def write(
         "final": asdict(final),
     }
     (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2) + "\n")
-    write_trace(out / "trace.parquet", x, r, r_hat, stages)
 
 
 def write_trace(
