@@ -798,7 +798,7 @@ def sweep(
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Run a grid of simulations on Dask: DIR/sweep.parquet and DIR/points/<hash>/ (resumable)."""
-    from dat_runtime.sweep import report
+    from dat_runtime.sweeps import report
 
     report(config_path, grid or [], sets=sets or [], trials=trials, steps=steps, seed=seed,
            scheduler=scheduler, trials_per_task=trials_per_task, out=out,

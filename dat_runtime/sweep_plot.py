@@ -21,7 +21,7 @@ _Z = 1.96  # the error bars: a 95 % normal interval of the Monte Carlo mean
 
 def is_sweep(path: Path) -> bool:
     """Whether ``path`` is a sweep directory (it holds sweep.parquet)."""
-    from dat_runtime.sweep import SWEEP_FILE
+    from dat_runtime.sweeps import SWEEP_FILE
 
     return (Path(path) / SWEEP_FILE).is_file()
 
@@ -48,7 +48,7 @@ def plot_sweep(sweep_dir: Path, out: Path, dpi: int = 110) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dat_runtime.sweep import read
+    from dat_runtime.sweeps import read
 
     table = read(sweep_dir)
     keys = sweep_keys(table)

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dat_runtime import sweep
+from dat_runtime import sweeps as sweep
 from dat_runtime.errors import ConfigError
 
 from .conftest import paper, stop, wait_for
@@ -113,31 +113,30 @@ def test_cluster_local_and_separate_simulate_calls_give_the_same_sweep(
     assert res.returncode == 0, res.stderr
     remote = sweep.read(tmp_path / "remote")
     assert list(remote["status"]) == ["done"] * 4
-    assert "4 points (4 run, 0 resumed, 0 refused)" in res.stdout
+    assert "4 points (4 run, 0 resumed, 0 refused)" in res.stdout, res.stdout
     # the embedded default, a LocalCluster, one task per point
     local = sweep.run(None, GRID, trials=6, steps=60, seed=9, workers=2,
                       out=tmp_path / "local").table  # fmt: skip
     pd.testing.assert_frame_equal(_values(remote), _values(local), check_exact=True)
-    # separate `simulate` calls of each point
-    procs = []
+    # separate `dat-runtime simulate` calls of each point (the command, in this process)
+    from typer.testing import CliRunner
+
+    from dat_runtime.cli import app
+
     for _, row in local.iterrows():
-        sets = [f"network.drop_prob={row['network.drop_prob']}",
-                f"algorithm.tau={row['algorithm.tau']}"]  # fmt: skip
         out = tmp_path / f"sim-{row['point']}"
-        args = ["simulate", *SMALL, "--set", sets[0], "--set", sets[1], "--out", str(out)]
-        procs.append((row, out, subprocess.Popen([sys.executable, "-m", "dat_runtime", *args],
-                                                 stdout=subprocess.DEVNULL,
-                                                 stderr=subprocess.PIPE, text=True)))  # fmt: skip
-    for row, out, p in procs:
-        _, err = p.communicate(timeout=240)
-        assert p.returncode == 0, err
+        res = CliRunner().invoke(app, ["simulate", *SMALL,
+                                       "--set", f"network.drop_prob={row['network.drop_prob']}",
+                                       "--set", f"algorithm.tau={row['algorithm.tau']}",
+                                       "--out", str(out)])  # fmt: skip
+        assert res.exit_code == 0, res.output
         final = json.loads((out / "summary.json").read_text())["final"]
         for name in FIGURES:
             assert row[name] == final[name], name  # value for value
         point = json.loads((tmp_path / "local" / "points" / row["point"] / "summary.json")
                            .read_text())  # fmt: skip
-        assert point["final"] == final and point["config"]["algorithm"]["tau"] == row[
-            "algorithm.tau"]  # fmt: skip
+        assert point["final"] == final
+        assert point["config"]["algorithm"]["tau"] == row["algorithm.tau"]
 
 
 def test_trials_split_over_tasks_give_the_same_samples() -> None:
@@ -238,8 +237,8 @@ def test_ctrl_c_keeps_finished_points_and_the_next_run_resumes(
     tmp_path: Path, scheduler: str
 ) -> None:
     out = tmp_path / "s"
-    args = ["sweep", "--grid", "network.drop_prob=0.0,0.1,0.2,0.3,0.4,0.5", "--trials", "40",
-            "--steps", "4000", "--scheduler", scheduler, "--out", str(out)]  # fmt: skip
+    args = ["sweep", "--grid", "network.drop_prob=0.0,0.1,0.2,0.3,0.4,0.5,0.6,0.7", "--trials",
+            "20", "--steps", "1500", "--scheduler", scheduler, "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen([sys.executable, "-m", "dat_runtime", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
@@ -255,13 +254,13 @@ def test_ctrl_c_keeps_finished_points_and_the_next_run_resumes(
     assert "more points finished and kept in" in outp, outp
     table = sweep.read(out)
     done = table[table["status"] == "done"]
-    assert 1 <= len(done) < 6 and set(table["status"]) <= {"done", "pending"}
+    assert 1 <= len(done) < 8 and set(table["status"]) <= {"done", "pending"}
     for key in done["point"]:
         assert (points / key / "summary.json").is_file()
     assert not [p for p in points.iterdir() if p.name.startswith(".")]  # no half-written point
     res = cli(*args)
     assert res.returncode == 0, res.stderr
-    assert f"({6 - len(done)} run, {len(done)} resumed, 0 refused)" in res.stdout
+    assert f"({8 - len(done)} run, {len(done)} resumed, 0 refused)" in res.stdout
     final = sweep.read(out)
     assert (final["status"] == "done").all()
     before = done.set_index("point")[FIGURES]

@@ -28,7 +28,9 @@ Rules the results rely on:
 a list or a table is stored as its JSON text), ``point`` (the key), ``status`` (``done``,
 ``refused``, ``pending``), ``admissible`` and ``reason``, ``trials``, ``steps``, ``seed``, the
 final figures with their Monte Carlo standard errors, and the theory: ``bound`` (Theorem 1),
-``lemma4_error``, ``ratio`` (α/β), ``rate`` and ``lambda2``.
+``lemma4_error``, ``ratio`` (α/β), ``rate`` and ``lambda2``.  The theory is the paper's, for
+Bernoulli drops θ alone: ``theory_applies`` is False for a point with a latency or bursts, which
+it does not cover (docs/beyond-the-paper.md).
 """
 
 from __future__ import annotations
@@ -374,6 +376,7 @@ def _table(sp: SweepPlan, finals: Mapping[str, Mapping[str, Any]]) -> pd.DataFra
             row[name] = math.nan if final is None else final[name]
         row["step"] = -1 if final is None else int(final["step"])
         row.update(p.theory)
+        row["theory_applies"] = p.params.latency == 0 and p.params.burst is None
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -641,7 +644,7 @@ def report(
 
 _FIXED_COLUMNS = {
     "point", "status", "admissible", "reason", "trials", "steps", "seed", "step",
-    *FINAL_FIELDS, "ratio", "rate", "lambda2",
+    *FINAL_FIELDS, "ratio", "rate", "lambda2", "theory_applies",
 }  # fmt: skip
 
 
