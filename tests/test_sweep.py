@@ -188,6 +188,16 @@ def test_resume_runs_only_what_is_missing_and_refuses_inadmissible_gains(
                        allow_inadmissible=True).table  # fmt: skip
     assert (forced["status"] == "done").all()
     assert list(forced["admissible"]) == list(t["admissible"])
+    # dat-runtime plot SWEEP_DIR: one PNG per swept number
+    from typer.testing import CliRunner
+
+    from dat_runtime.cli import app
+
+    res = CliRunner().invoke(app, ["plot", str(out), "--out", str(tmp_path / "fig")])
+    assert res.exit_code == 0, res.output
+    pngs = sorted(p.name for p in (tmp_path / "fig").iterdir())
+    assert pngs == ["sweep-algorithm_epsilon.png", "sweep-network_drop_prob.png"]
+    assert all((tmp_path / "fig" / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in pngs)
 
 
 @pytest.mark.parametrize(
