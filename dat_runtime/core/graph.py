@@ -21,6 +21,7 @@ __all__ = [
     "erdos_renyi",
     "expected_degrees",
     "expected_laplacian",
+    "expected_laplacian_dense",
     "geometric",
     "grid",
     "is_connected",
@@ -137,6 +138,18 @@ def expected_laplacian(
     w = 1.0 - np.asarray(drop_prob, dtype=np.float64)
     adj = _adjacency(edges, n_agents, w)
     return (sp.diags(expected_degrees(edges, n_agents, drop_prob)) - adj).tocsr()
+
+
+def expected_laplacian_dense(
+    edges: Edges, n_agents: int, drop_prob: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """L̄ as a dense array, numpy only: the same entries as :func:`expected_laplacian`."""
+    w = 1.0 - np.asarray(drop_prob, dtype=np.float64)
+    lap = np.zeros((n_agents, n_agents))
+    lap[edges[:, 0], edges[:, 1]] = -w
+    lap[edges[:, 1], edges[:, 0]] = -w
+    lap[np.diag_indices(n_agents)] = expected_degrees(edges, n_agents, drop_prob)
+    return lap
 
 
 def algebraic_connectivity(laplacian: sp.csr_matrix) -> float:

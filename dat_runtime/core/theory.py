@@ -1,19 +1,36 @@
 """What the paper proves about a configuration: admissible gains, Lemma lem4, Theorem theor:conv.
 
-All on the expected graph Ḡ (L̄ = E[L̃], lem3).  Sparse throughout, so it scales to large graphs.
+All on the expected graph Ḡ (L̄ = E[L̃], lem3).  Up to ``DENSE_MAX`` agents with numpy alone (the
+monitor of a deployment needs no SciPy: the lean runtime install); above it sparse (SciPy, the
+``sim`` extra), so it scales to large graphs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dat_runtime.core import graph
 from dat_runtime.core.params import Params
+from dat_runtime.errors import ConfigError
 
-__all__ = ["Theory", "admissibility_violations", "analyse", "bound", "lemma4"]
+__all__ = ["DENSE_MAX", "Theory", "admissibility_violations", "analyse", "bound", "lemma4"]
+
+DENSE_MAX = 2000  # agents up to which L̄ is dense and its spectrum numpy's eigh
+
+
+def _scipy_sparse_linalg() -> ModuleType:
+    """scipy.sparse.linalg, for graphs of more than DENSE_MAX agents (the ``sim`` extra)."""
+    try:
+        import scipy.sparse.linalg as spla
+    except ImportError:
+        raise ConfigError(
+            f"graph: more than {DENSE_MAX} agents need SciPy (pip install 'dat-runtime[sim]')"
+        ) from None
+    return spla
 
 
 @dataclass(frozen=True)
@@ -29,14 +46,15 @@ class Theory:
 
 
 def analyse(params: Params) -> Theory:
-    from scipy.sparse.linalg import eigsh
-
-    lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
     d_max = float(graph.expected_degrees(params.edges, params.n_agents, params.drop_prob).max())
-    lam2 = graph.algebraic_connectivity(lap)
-    if params.n_agents <= 2000:
-        lam_max = float(np.linalg.eigvalsh(lap.toarray())[-1])
+    if params.n_agents <= DENSE_MAX:
+        lap = graph.expected_laplacian_dense(params.edges, params.n_agents, params.drop_prob)
+        spectrum = np.linalg.eigvalsh(lap)
+        lam2, lam_max = float(spectrum[1]), float(spectrum[-1])
     else:
+        eigsh = _scipy_sparse_linalg().eigsh
+        lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
+        lam2 = graph.algebraic_connectivity(lap)
         lam_max = float(eigsh(lap, k=1, which="LA", return_eigenvectors=False)[0])
     eps, alpha = params.eps, params.alpha
     beta = alpha + eps * lam2
@@ -78,17 +96,28 @@ def admissibility_violations(params: Params) -> list[str]:
 
 def lemma4(params: Params, stages: int | None = None) -> NDArray[np.float64]:
     """lem4: x^{p,*} = (αI + εL̄)^{−p} α^p r* for p = 1..n; returns shape (n, N)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
-
     n = params.stages if stages is None else stages
-    lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
     out = np.empty((n, params.n_agents))
     if params.alpha <= 0:  # αI + εL̄ is singular: lem4 says nothing (it needs α > 0)
         out.fill(np.nan)
         return out
-    solve = splu((params.alpha * sp.identity(params.n_agents) + params.eps * lap).tocsc()).solve
     x = params.r_star.astype(np.float64)
+    if params.n_agents <= DENSE_MAX:
+        # L̄ = V diag(λ) Vᵀ, so x^{p,*} = V diag((α / (α + ελ))^p) Vᵀ r*
+        lam, vec = np.linalg.eigh(
+            graph.expected_laplacian_dense(params.edges, params.n_agents, params.drop_prob)
+        )
+        coef = vec.T @ x
+        gain = params.alpha / (params.alpha + params.eps * lam)
+        for p in range(n):
+            coef = coef * gain
+            out[p] = vec @ coef
+        return out
+    import scipy.sparse as sp
+
+    splu = _scipy_sparse_linalg().splu
+    lap = graph.expected_laplacian(params.edges, params.n_agents, params.drop_prob)
+    solve = splu((params.alpha * sp.identity(params.n_agents) + params.eps * lap).tocsc()).solve
     for p in range(n):
         x = solve(params.alpha * x)  # eq5-23: x^{p,*} = (αI + εL̄)^{-1} α x^{p−1,*}
         out[p] = x
