@@ -42,6 +42,7 @@ from dat_runtime.errors import ConfigError
 __all__ = ["Target", "parse_target", "RerunSink", "agent_colors", "read_scalars"]
 
 APP_ID = "dat-runtime"
+FLUSH_S = 5.0  # the longest a closing sink waits for a reachable viewer to take the data
 
 
 @dataclass(frozen=True)
@@ -143,8 +144,14 @@ class RerunSink:
         recording_id: str | None = None,
         stage_every: int = 1,
     ) -> None:
-        import rerun as rr
-        import rerun.blueprint as rrb
+        try:
+            import rerun as rr
+            import rerun.blueprint as rrb
+        except ImportError:
+            raise ConfigError(
+                "--rerun: the dashboard needs rerun-sdk (pip install 'dat-runtime[dashboard]'; "
+                "in containers, the full image)"
+            ) from None
 
         self._rr = rr
         self.params = params
@@ -350,10 +357,20 @@ class RerunSink:
         self.rec.log("network/graph", rr.GraphEdges(edges, graph_type="undirected"), static=True)
 
     def close(self) -> None:
-        """Flush (at most 10 s: a viewer that went away must not hang us) and disconnect; a viewer
-        this sink started keeps running (serve).  Raises ConfigError if the data could not go."""
+        """Flush and disconnect; a viewer this sink started keeps running (serve).  Raises
+        ConfigError if the data could not go.
+
+        Bounded: a viewer that does not accept a TCP connection now gets no flush at all (its
+        data is dropped), one that does gets at most ``FLUSH_S``; Rerun's disconnect then waits at
+        most its own 5 s for a connection it is still attempting."""
+        reachable = self._viewer_reachable()
         try:
-            self.rec.flush(timeout_sec=10.0)
+            if not reachable:
+                raise ConfigError(
+                    f"--rerun: the viewer at {self.url} is not reachable; its dashboard data is "
+                    "dropped (the results are written all the same)"
+                )
+            self.rec.flush(timeout_sec=FLUSH_S)
         except RuntimeError as err:
             raise ConfigError(f"--rerun: the dashboard data could not be sent: {err}") from None
         finally:
@@ -361,6 +378,22 @@ class RerunSink:
                 self.rec.disconnect()
             except RuntimeError:
                 pass
+
+    def _viewer_reachable(self) -> bool:
+        """Whether the gRPC endpoint streamed to (connect, serve) accepts a TCP connection within
+        a second; True for the other targets (a file, the spawned desktop viewer)."""
+        url = self.url if "://" in self.url and "?url=" not in self.url else ""
+        if "?url=" in self.url:  # serve: the web viewer's page carries the gRPC URL
+            url = self.url.split("?url=", 1)[1]
+        if not url:
+            return True
+        hostport = url.split("://", 1)[1].split("/", 1)[0]
+        host, _, port = hostport.rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port or 9876)), timeout=1.0):
+                return True
+        except (OSError, ValueError):
+            return False
 
     def stop_viewer(self) -> None:
         """Stop the viewer this sink started (``serve``), if any."""
