@@ -133,3 +133,25 @@ def check(path: str | Path, now: float | None = None) -> Health:
     if phase == "waiting" and data.get("waiting_for"):
         phase = f"waiting for {data['waiting_for']}"
     return Health(True, f"{who} {phase}{where}, last heartbeat {age:.1f} s ago")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m dat_runtime.runtime.health [PATH]``: ``dat-runtime health`` without loading the
+    command line (a tenth of its start-up time): the image's HEALTHCHECK, run every few seconds."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    where = args[0] if args else os.environ.get("DAT_HEARTBEAT")
+    if not where:
+        print("error: health: no heartbeat file: give PATH or set DAT_HEARTBEAT", file=sys.stderr)
+        return 2
+    state = check(where)
+    print(
+        ("healthy: " if state.healthy else "unhealthy: ") + state.message,
+        file=sys.stdout if state.healthy else sys.stderr,
+    )
+    return 0 if state.healthy else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
