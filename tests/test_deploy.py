@@ -2,7 +2,8 @@
 ``config`` on deploy/compose.yaml (the compose-go binary, as ``docker compose config`` runs it) and
 kubernetes-validate on deploy/k8s/.  Each tool comes from a PyPI package of the ``deploy`` extra
 (``pip install -e '.[deploy]'``; .ci/run installs it).  Each check is also shown a broken file,
-so a tool that accepts anything would fail the test."""
+so a tool that accepts anything would fail the test.  A missing tool skips, saying which; under
+CI (``CI`` set) it fails instead."""
 
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
+
+from tests.containers import compose_binary, require
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -24,9 +28,10 @@ def _tool(name: str, package: str) -> str:
     """The tool in this environment's bin/ (where pip put it), else on PATH; skip if absent."""
     here = Path(sys.executable).parent / name
     found = str(here) if here.exists() else shutil.which(name)
-    if found is None:
-        pytest.skip(f"{name} is not installed (pip install '{package}', or the deploy extra)")
-    return found
+    require(
+        found is not None, f"{name} is not installed (pip install '{package}', or the deploy extra)"
+    )
+    return str(found)
 
 
 def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -49,20 +54,22 @@ def test_dockerfile_shape() -> None:
     assert text.count("\nFROM ") + text.startswith("FROM ") >= 2  # multi-stage
     assert "ARG BASE_IMAGE=" in text and "FROM ${BASE_IMAGE}" in text
     assert 'ENTRYPOINT ["dat-runtime"]' in text
-    assert 'CMD ["dat-runtime", "health"]' in text
+    # the two targets, runtime last (the default of `docker build`)
+    stages = [line.split()[-1] for line in text.splitlines() if line.startswith("FROM ")]
+    assert "full" in stages and stages[-1] == "runtime"
+    assert 'CMD ["python3", "-m", "dat_runtime.runtime.health"]' in text
     assert "\nUSER 10001:10001\n" in text
 
 
 def _compose_binary() -> str:
     """The Compose binary that the compose-go package ships (its Python wrapper script loses
     the exit status, so the binary is called directly)."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("compose")
-    for where in (spec.submodule_search_locations or []) if spec else []:
-        if (Path(where) / "docker-compose").is_file():
-            return str(Path(where) / "docker-compose")
-    pytest.skip("compose-go is not installed (pip install compose-go, or the deploy extra)")
+    binary = compose_binary()
+    require(
+        binary is not None,
+        "compose-go is not installed (pip install compose-go, or the deploy extra)",
+    )
+    return str(binary)
 
 
 def _compose(*args: str) -> subprocess.CompletedProcess[str]:
@@ -75,13 +82,12 @@ def test_compose_config_accepts_the_compose_file(tmp_path: Path) -> None:
     res = _compose("-f", str(DEPLOY / "compose.yaml"), "config", "--format", "json")
     assert res.returncode == 0, res.stderr
     services = json.loads(res.stdout)["services"]
-    assert set(services) == {"router", "agent-0", "agent-1", "agent-2", "agent-3", "monitor"} | {
-        "viewer"
-    }
+    assert set(services) == {"router", "agent-0", "agent-1", "agent-2", "agent-3", "monitor"}
     ids = sorted(services[f"agent-{i}"]["environment"]["DAT_ID"] for i in range(4))
     assert ids == ["0", "1", "2", "3"]
     for name, svc in services.items():
-        if name != "router" and name != "viewer":
+        assert svc["build"]["target"] == "runtime"
+        if name != "router":
             assert svc["environment"]["DAT_ZENOH_MODE"] == "client"
             assert svc["environment"]["DAT_CONNECT"] == "tcp/router:7447"
     broken = tmp_path / "compose.yaml"
@@ -93,8 +99,8 @@ def test_compose_config_accepts_the_compose_file(tmp_path: Path) -> None:
 def test_docker_compose_config_as_a_cli_plugin(tmp_path: Path) -> None:
     """``docker compose config`` itself: the same binary linked as the docker CLI's plugin."""
     docker = shutil.which("docker")
-    if docker is None:
-        pytest.skip("no docker CLI client on this machine (the compose binary is checked above)")
+    require(docker is not None, "no docker CLI client on this machine")
+    assert docker is not None
     binary = _compose_binary()
     plugins = tmp_path / "docker" / "cli-plugins"
     plugins.mkdir(parents=True)
@@ -146,10 +152,31 @@ def test_kubernetes_validate_refuses_a_broken_manifest(tmp_path: Path) -> None:
     broken.write_text(text.replace("replicas: 4", 'replicas: "four"'))
     res = _run(tool, "--strict", str(broken))
     assert res.returncode != 0
+    said = res.stdout + res.stderr
+    assert "replicas" in said and "'four' is not of type 'integer'" in said, said
+
+
+def _docs(path: Path) -> list[dict]:
+    return [d for d in yaml.safe_load_all(path.read_text()) if d]
 
 
 def test_the_statefulset_pod_index_is_the_agent_id() -> None:
-    text = (DEPLOY / "k8s" / "agents.yaml").read_text()
-    assert "kind: StatefulSet" in text
-    assert "fieldPath: metadata.labels['apps.kubernetes.io/pod-index']" in text
-    assert "- name: DAT_ID" in text
+    (sts,) = [d for d in _docs(DEPLOY / "k8s" / "agents.yaml") if d["kind"] == "StatefulSet"]
+    (agent,) = sts["spec"]["template"]["spec"]["containers"]
+    env = {e["name"]: e for e in agent["env"]}
+    field = env["DAT_ID"]["valueFrom"]["fieldRef"]["fieldPath"]
+    assert field == "metadata.labels['apps.kubernetes.io/pod-index']"
+    assert sts["spec"]["replicas"] == 4  # the paper example's agents
+
+
+def test_compose_dashboard_override_runs_the_viewer_from_the_full_image() -> None:
+    res = _compose("-f", str(DEPLOY / "compose.yaml"), "-f", str(DEPLOY / "compose.dashboard.yaml"),
+                   "config", "--format", "json")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    services = json.loads(res.stdout)["services"]
+    assert services["viewer"]["build"]["target"] == "full"
+    assert services["monitor"]["build"]["target"] == "full"
+    assert (
+        services["monitor"]["environment"]["DAT_RERUN"] == "connect rerun+http://viewer:9876/proxy"
+    )
+    assert services["agent-0"]["build"]["target"] == "runtime"

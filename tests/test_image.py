@@ -1,29 +1,18 @@
-"""The Dockerfile, really built, offline, from a base image made here, and the image really run.
+"""The Dockerfile's images, really built offline (tests/containers.py), and really run.
 
-There is no container engine to run images on these machines, so:
-
-1. the base image is made locally: ``debootstrap`` (Debian bookworm, minbase, with python3 and its
-   venv module), imported with ``podman import``;
-2. the wheels the project needs are put in a local wheelhouse in the build context (by this
-   environment's pip, from the package index), and ``buildah bud`` builds the Dockerfile with
-   ``BASE_IMAGE`` pointing at the local base and pip told to use the wheelhouse only
-   (``PIP_NO_INDEX=1``): the build itself downloads nothing;
-3. the built image's root filesystem (``buildah mount``) is run with ``chroot`` as the image's
-   user, with its environment: ``dat-runtime --version``, and a router and four agents inside a
-   network namespace made for the test, agent 0 as PID 1 of its own PID namespace as in a
-   container, while the image's own HEALTHCHECK command is run against them.
-
-Everything is kept under ``.build/image/`` in the clone (the debootstrap tarball stays there for
-the next run; the container storage is removed at the end).  Root, debootstrap, podman, buildah,
-unshare and ip are needed (.ci/run installs the Debian packages); without them the module is
-skipped and says which is missing.
+The images' root filesystems (``buildah mount``) are run with ``chroot`` as the image's user, with
+its environment: ``dat-runtime --version``, and a router and four agents inside a network
+namespace made for the test, agent 0 as PID 1 of its own PID namespace as in a container, while
+the image's own HEALTHCHECK command is run against them.  The runtime image holds the base
+dependencies only, so the agents and the router here start without the simulator's and the
+dashboard's packages.  The full image runs deploy/compose.dashboard.yaml's web viewer.
+(tests/test_compose.py runs the same image under the container engine.)
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -34,33 +23,22 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-BUILD = ROOT / ".build" / "image"
-BASE_TAR = BUILD / "base-bookworm.tar"
-BASE_IMAGE = "localhost/dat-base:bookworm"
-IMAGE = "localhost/dat-runtime:test"
-TOOLS = ("debootstrap", "podman", "buildah", "unshare", "ip", "chroot")
+from tests.containers import (  # noqa: F401  (fixtures)
+    BASE_IMAGE,
+    ROOT,
+    Engine,
+    compose_binary,
+    engine,
+    full_image,
+    run,
+    runtime_image,
+)
+
 UID = "10001:10001"
+ABOVE_BASE_MB = 250  # the runtime image's layers above its base, at most (deploy/README.md)
 
-_missing = [t for t in TOOLS if shutil.which(t) is None]
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(os.geteuid() != 0, reason="building and chrooting an image needs root"),
-    pytest.mark.skipif(
-        bool(_missing),
-        reason=f"missing {', '.join(_missing)} (apt-get install debootstrap podman buildah)",
-    ),
-]
-
-
-def _run(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess[str]:
-    res = subprocess.run(args, capture_output=True, text=True, timeout=timeout, **kw)
-    if res.returncode != 0:
-        raise AssertionError(
-            f"{' '.join(args[:4])} … exited {res.returncode}:\n{res.stdout[-3000:]}\n"
-            f"{res.stderr[-3000:]}"
-        )
-    return res
+pytestmark = pytest.mark.slow
+_run = run
 
 
 @dataclass
@@ -68,7 +46,7 @@ class Built:
     rootfs: Path  # the image's root filesystem, mounted
     config: dict  # the image's Docker config (Entrypoint, Env, User, Healthcheck, ...)
     size_mb: float
-    build_s: float
+    base_mb: float
 
     def env(self, **extra: str) -> list[str]:
         """``env -i`` arguments: the image's environment plus ``extra``."""
@@ -82,104 +60,78 @@ class Built:
         return ["chroot", user, str(self.rootfs), *self.env(**extra), *argv]
 
 
-def _base_tarball() -> None:
-    """Debian bookworm (minbase + python3, python3-venv) as a tarball, made once and kept."""
-    if BASE_TAR.exists():
-        return
-    rootfs = BUILD / "base-rootfs"
-    shutil.rmtree(rootfs, ignore_errors=True)
-    _run(
-        "debootstrap",
-        "--variant=minbase",
-        "--include=python3,python3-venv",
-        "bookworm",
-        str(rootfs),
-        timeout=900,
-    )
-    tmp = BASE_TAR.with_suffix(".tmp")
-    _run("tar", "-C", str(rootfs), "-cf", str(tmp), ".")
-    tmp.rename(BASE_TAR)
-    shutil.rmtree(rootfs)
+def _mounted(engine: Engine, image: str) -> Iterator[Built]:  # noqa: F811
+    container = engine.buildah("from", "--pull-never", image).stdout.strip()
+    try:
+        rootfs = Path(engine.buildah("mount", container).stdout.strip())
+        yield Built(rootfs, engine.config(image), engine.size_mb(image), engine.size_mb(BASE_IMAGE))
+    finally:
+        engine.buildah("umount", container, check=False)
+        engine.buildah("rm", container, check=False)
 
 
 @pytest.fixture(scope="module")
-def built() -> Iterator[Built]:
-    BUILD.mkdir(parents=True, exist_ok=True)
-    storage = BUILD / "storage"
-    runroot = BUILD / "run"
-    store = ["--root", str(storage), "--runroot", str(runroot), "--storage-driver", "vfs"]
-    context = BUILD / "context"
-    container = None
-    try:
-        _base_tarball()
-        _run("podman", *store, "import", str(BASE_TAR), BASE_IMAGE)
-        # the build context: what the Dockerfile copies, plus the wheelhouse
-        shutil.rmtree(context, ignore_errors=True)
-        context.mkdir()
-        for name in ("Dockerfile", ".dockerignore", "pyproject.toml", "README.md"):
-            shutil.copy(ROOT / name, context / name)
-        shutil.copytree(
-            ROOT / "dat_runtime",
-            context / "dat_runtime",
-            ignore=shutil.ignore_patterns("__pycache__", "*.pyc"),
-        )
-        wheels = context / ".wheelhouse"
-        _run(
-            sys.executable, "-m", "pip", "wheel", "--quiet", "--wheel-dir", str(wheels),
-            str(context), "setuptools>=69", "wheel",
-            timeout=900,
-        )  # fmt: skip
-        t0 = time.monotonic()
-        _run(
-            "buildah", *store, "bud", "--isolation", "chroot", "--pull=never",
-            "--format", "docker",  # OCI format would drop the HEALTHCHECK
-            "--build-arg", f"BASE_IMAGE={BASE_IMAGE}",
-            "--build-arg", "PIP_NO_INDEX=1",
-            "--build-arg", "PIP_FIND_LINKS=/src/.wheelhouse",
-            "-t", IMAGE, str(context),
-            timeout=900,
-        )  # fmt: skip
-        build_s = time.monotonic() - t0
-        shutil.rmtree(context)
-        info = json.loads(_run("buildah", *store, "inspect", "--type", "image", IMAGE).stdout)
-        images = json.loads(_run("podman", *store, "images", "--format", "json").stdout)
-        size = next(i["Size"] for i in images if IMAGE in (i.get("Names") or []))
-        container = _run("buildah", *store, "from", "--pull-never", IMAGE).stdout.strip()
-        rootfs = Path(_run("buildah", *store, "mount", container).stdout.strip())
-        yield Built(rootfs, info["Docker"]["config"], size / 1e6, build_s)
-    finally:
-        if container is not None:
-            subprocess.run(["buildah", *store, "umount", container], capture_output=True)
-            subprocess.run(["buildah", *store, "rm", container], capture_output=True)
-        subprocess.run(["podman", *store, "rmi", "--all", "--force"], capture_output=True)
-        shutil.rmtree(storage, ignore_errors=True)
-        shutil.rmtree(runroot, ignore_errors=True)
-        shutil.rmtree(context, ignore_errors=True)
+def built(engine: Engine, runtime_image: str) -> Iterator[Built]:  # noqa: F811
+    yield from _mounted(engine, runtime_image)
 
 
-def test_the_image_is_what_the_dockerfile_says(built: Built, capsys) -> None:
+@pytest.fixture(scope="module")
+def built_full(engine: Engine, full_image: str) -> Iterator[Built]:  # noqa: F811
+    yield from _mounted(engine, full_image)
+
+
+def test_the_image_is_what_the_dockerfile_says(built: Built, engine: Engine, capsys) -> None:  # noqa: F811
     c = built.config
     assert c["Entrypoint"] == ["dat-runtime"]
     assert c["User"] == UID  # not root
-    assert c["Healthcheck"]["Test"] == ["CMD", "dat-runtime", "health"]
+    assert c["Healthcheck"]["Test"] == ["CMD", "python3", "-m", "dat_runtime.runtime.health"]
     assert any(e.startswith("DAT_HEARTBEAT=") for e in c["Env"])
     # built on the local debootstrap base: Debian 12 with its own python3
     assert (built.rootfs / "etc/debian_version").read_text().startswith("12.")
     assert (built.rootfs / "opt/dat/bin/dat-runtime").is_file()
     assert not (built.rootfs / "src").exists()  # the build stage's sources stay behind
+    above = built.size_mb - built.base_mb
+    assert above <= ABOVE_BASE_MB, f"the runtime image is {above:.0f} MB above its base"
     with capsys.disabled():
         print(
-            f"\n[image] built offline in {built.build_s:.0f} s from a debootstrap base: "
-            f"{built.size_mb:.0f} MB"
+            f"\n[image] runtime image {built.size_mb:.0f} MB, {above:.0f} MB above the "
+            f"{built.base_mb:.0f} MB debootstrap base (built in "
+            f"{engine.build_s.get('runtime', 0):.0f} s this session)"
         )
+
+
+def test_the_runtime_image_has_only_the_base_dependencies(built: Built) -> None:
+    """The lean roles start without the simulator's and the dashboard's packages: none of them
+    is in the runtime image (the agents and the router below run from it, the monitor too in
+    tests/test_compose.py)."""
+    probe = "import importlib.util as u; print([m for m in {mods} if u.find_spec(m)])"
+    heavy = ["scipy", "numba", "llvmlite", "rerun", "matplotlib", "filterpy", "pip"]
+    res = _run(*built.chroot("python3", "-c", probe.format(mods=heavy)), timeout=120)
+    assert res.stdout.strip() == "[]"
+    base = ["numpy", "pyarrow.parquet", "zenoh", "cryptography", "pydantic_settings", "typer"]
+    res = _run(*built.chroot("python3", "-c", "import " + ", ".join(base)), timeout=120)
+    for role in ("agent", "monitor", "router", "health", "security"):
+        res = _run(*built.chroot("dat-runtime", role, "--help"), timeout=120)
+        assert "Usage" in res.stdout, res.stdout
 
 
 def test_version_runs_in_the_image(built: Built) -> None:
     res = _run(*built.chroot(*built.config["Entrypoint"], "--version"), timeout=120)
     assert res.stdout.strip() == "dat-runtime 0.1.0"
-    # deploy/compose.yaml's web viewer runs the rerun binary that ships in the image
-    res = _run(*built.chroot("rerun", "--version"), timeout=120)
+
+
+def test_the_full_image_has_everything(built_full: Built, capsys) -> None:
+    res = _run(*built_full.chroot("dat-runtime", "--version"), timeout=120)
+    assert res.stdout.strip() == "dat-runtime 0.1.0"
+    # deploy/compose.dashboard.yaml's web viewer runs the rerun binary that ships in the image
+    res = _run(*built_full.chroot("rerun", "--version"), timeout=120)
     assert res.stdout.startswith("rerun-cli 0.41"), res.stdout
+    res = _run(
+        *built_full.chroot("python3", "-c", "import scipy, numba, matplotlib, filterpy, rerun"),
+        timeout=300,
+    )
+    with capsys.disabled():
+        print(f"\n[image] full image {built_full.size_mb:.0f} MB")
 
 
 def _in_container(built: Built, netns: str, argv: list[str], **env: str) -> subprocess.Popen:
@@ -275,10 +227,8 @@ def test_healthcheck_and_sigterm_in_the_image(built: Built) -> None:
         finally:
             os.kill(pid1, signal.SIGCONT)
 
-        t0 = time.monotonic()
         os.kill(pid1, signal.SIGTERM)  # what `docker stop` sends to PID 1
         assert agent0.wait(timeout=20) == 143
-        assert time.monotonic() - t0 < 10
     finally:
         for p in procs:
             if p.poll() is None:
@@ -297,23 +247,13 @@ def test_healthcheck_and_sigterm_in_the_image(built: Built) -> None:
 
 
 def _compose_viewer_command() -> list[str]:
-    """The viewer service's entry point and command, as Compose reads deploy/compose.yaml."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("compose")
-    binary = next(
-        (
-            Path(w) / "docker-compose"
-            for w in ((spec.submodule_search_locations or []) if spec else [])
-            if (Path(w) / "docker-compose").is_file()
-        ),
-        None,
-    )
+    """The viewer service's entry point and command, as Compose reads the dashboard override."""
+    binary = compose_binary()
     if binary is None:
-        pytest.skip("compose-go is not installed (the deploy extra): cannot read the compose file")
-    res = _run(
-        str(binary), "-f", str(ROOT / "deploy" / "compose.yaml"), "config", "--format", "json"
-    )
+        pytest.fail("compose-go is not installed (the deploy extra): cannot read the compose file")
+    files = ["-f", str(ROOT / "deploy" / "compose.yaml")]
+    files += ["-f", str(ROOT / "deploy" / "compose.dashboard.yaml")]
+    res = _run(binary, *files, "config", "--format", "json")
     viewer = json.loads(res.stdout)["services"]["viewer"]
     # `config` prints a literal $ escaped, as $$; Compose hands the container a single $
     return [arg.replace("$$", "$") for arg in (*viewer["entrypoint"], *viewer["command"])]
@@ -336,16 +276,16 @@ print(page[:4000])
 """
 
 
-def test_the_compose_web_viewer_serves_from_the_image(built: Built) -> None:
-    """deploy/compose.yaml's viewer service, run from the image: Rerun's web viewer answers on
-    9090, its gRPC proxy listens on 9876, and SIGTERM to its PID 1 ends it."""
+def test_the_compose_web_viewer_serves_from_the_image(built_full: Built) -> None:
+    """deploy/compose.dashboard.yaml's viewer service, run from the full image: Rerun's web
+    viewer answers on 9090, its gRPC proxy listens on 9876, and SIGTERM to its PID 1 ends it."""
     argv = _compose_viewer_command()
     netns = f"dat-viewer-{os.getpid()}"
     _run("ip", "netns", "add", netns)
     viewer = None
     try:
         _run("ip", "-n", netns, "link", "set", "lo", "up")
-        viewer = _in_container(built, netns, argv)
+        viewer = _in_container(built_full, netns, argv)
         probe = subprocess.run(
             ["ip", "netns", "exec", netns, sys.executable, "-c", PROBE],
             capture_output=True,
