@@ -1,25 +1,29 @@
-# dat-runtime on one host: a Zenoh router, the paper example's 4 agents, the monitor and Rerun's
-# web viewer.  `docker compose -f deploy/compose.yaml up --build`, then open
-#   http://localhost:9090/?url=rerun+http://localhost:9876/proxy
-# Across machines: deploy/README.md (the same file, with DAT_ROUTER_HOST on the agents' hosts).
+# dat-runtime on one host: a Zenoh router, the paper example's 4 agents and the monitor, each in its
+# own container, all from the runtime image.  `docker compose -f deploy/compose.yaml up --build`.
+# The live dashboard (Rerun's web viewer, and the monitor streaming to it, from the full image):
+#   docker compose -f deploy/compose.yaml -f deploy/compose.dashboard.yaml up --build
+# then open http://localhost:9090/?url=rerun+http://localhost:9876/proxy
+# Across machines: deploy/README.md (the same file, with DAT_ROUTER_HOST on the agents' hosts;
+# deploy/compose.sites.yaml for two sites joined by the router).
 #
 # Variables (environment or an .env file beside this file):
-#   DAT_IMAGE        image name                       (dat-runtime:latest, built from ../Dockerfile)
+#   DAT_IMAGE        the runtime image                (dat-runtime:runtime, ../Dockerfile's default)
 #   DAT_ROUTER_HOST  where agents and monitor find the router (router: the service on this host)
 #   DAT_ROUTER_PORT  the router's port, published on this host                            (7447)
 #   DAT_RUN_SET      config overrides for every process: one, or a JSON list   (run.steps=2000)
 #                    e.g. DAT_RUN_SET='["run.steps=5000", "run.seed=3"]'
-#   DAT_WEB_PORT     the web viewer's port, published on this host                        (9090)
-#   DAT_GRPC_PORT    the viewer's gRPC port; the browser connects to it as well           (9876)
+#   DAT_AGENT_RESTART  the agents' restart policy: "no", or on-failure with
+#                    DAT_RUN_SET including runtime.clock='realtime' (a restarted agent rejoins)
 # Every process must use the same config: the embedded paper example plus DAT_RUN_SET.
 
 name: dat-runtime
 
 x-dat: &dat
-  image: ${DAT_IMAGE:-dat-runtime:latest}
+  image: ${DAT_IMAGE:-dat-runtime:runtime}
   build:
     context: ..
     dockerfile: Dockerfile
+    target: runtime
   restart: "no"
   stop_grace_period: 20s
 
@@ -35,6 +39,7 @@ x-agent-env: &agent-env
 x-agent: &agent
   <<: *dat
   command: ["agent"]
+  restart: ${DAT_AGENT_RESTART:-no}
   # an agent publishes nothing on this host: its dashboard and results are the monitor's
 
 services:
@@ -42,9 +47,9 @@ services:
     <<: *dat
     command: ["router"]
     environment:
-      DAT_LISTEN: tcp/0.0.0.0:7447
+      DAT_LISTEN: tcp/0.0.0.0:${DAT_ROUTER_PORT:-7447}
     ports:
-      - "${DAT_ROUTER_PORT:-7447}:7447"
+      - "${DAT_ROUTER_PORT:-7447}:${DAT_ROUTER_PORT:-7447}"
     restart: unless-stopped
 
   agent-0:
@@ -75,27 +80,9 @@ services:
       <<: *client-env
       DAT_OUT: /results/run
       DAT_OVERWRITE: "true"
-      DAT_RERUN: connect rerun+http://viewer:9876/proxy
+      DAT_RERUN: ${DAT_RERUN:-off}  # the dashboard override streams to its viewer
     volumes:
       - results:/results
-
-  viewer:
-    <<: *dat
-    # Rerun's web viewer and its gRPC proxy, from the same image (the rerun binary ships in it);
-    # no usage data is sent (analytics disabled first).  rerun ignores SIGTERM as PID 1, so the
-    # shell stays PID 1 and passes SIGTERM on (`docker compose stop` then ends it at once).
-    entrypoint: ["/bin/sh", "-c"]
-    command:
-      - >-
-        rerun analytics disable >/dev/null || exit 1;
-        rerun --serve-web --bind 0.0.0.0 --web-viewer-port 9090 --port 9876 &
-        trap 'kill $$!' TERM INT; wait $$!
-    ports:
-      - "${DAT_WEB_PORT:-9090}:9090"
-      - "${DAT_GRPC_PORT:-9876}:9876"
-    healthcheck:
-      disable: true  # no heartbeat: it is not a dat-runtime process
-    restart: unless-stopped
 
 volumes:
   results:

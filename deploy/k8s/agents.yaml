@@ -45,7 +45,7 @@ spec:
       terminationGracePeriodSeconds: 20
       containers:
         - name: agent
-          image: dat-runtime:latest
+          image: dat-runtime:runtime
           imagePullPolicy: IfNotPresent
           args: ["agent"]
           envFrom:

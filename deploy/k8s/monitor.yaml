@@ -38,7 +38,7 @@ spec:
         fsGroup: 10001  # the claim is writable by the non-root user
       containers:
         - name: monitor
-          image: dat-runtime:latest
+          image: dat-runtime:full  # it saves a Rerun recording: the full image has Rerun
           imagePullPolicy: IfNotPresent
           args: ["monitor"]
           envFrom:

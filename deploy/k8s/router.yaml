@@ -24,7 +24,7 @@ spec:
         runAsGroup: 10001
       containers:
         - name: router
-          image: dat-runtime:latest
+          image: dat-runtime:runtime
           imagePullPolicy: IfNotPresent
           args: ["router"]
           env:

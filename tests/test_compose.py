@@ -1,0 +1,371 @@
+"""deploy/compose.yaml brought up for real: router, 4 agents and the monitor, each in its own
+container from the runtime image, on the compose network, under podman's Docker API (the engine of
+tests/containers.py), with the commands deploy/README.md gives a user:
+
+    docker compose -f deploy/compose.yaml up -d
+    docker compose -f deploy/compose.yaml cp monitor:/results/run ./results-run
+    docker compose -f deploy/compose.yaml down -v
+
+The run finishes, its results come off the volume, and the trace equals ``simulate --trials 1``
+with the same seed to 1e-9.  While it runs the engine reports every container healthy (the
+image's HEALTHCHECK, run by ``podman healthcheck run``: the periodic timers need systemd, which is
+absent here, and read back with ``docker inspect``).  ``down -v`` leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from dat_runtime import config
+from dat_runtime.sim import simulate
+from tests.conftest import paper, wait_for
+from tests.containers import (  # noqa: F401  (fixtures)
+    ROOT,
+    Engine,
+    compose_binary,
+    engine,
+    require,
+    run,
+    runtime_image,
+)
+
+pytestmark = pytest.mark.slow
+
+COMPOSE = ROOT / "deploy" / "compose.yaml"
+SERVICES = ("router", "agent-0", "agent-1", "agent-2", "agent-3", "monitor")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Project:
+    """One compose project on the engine: ``docker compose -p NAME -f FILE …``."""
+
+    engine: Engine
+    name: str
+    files: tuple[Path, ...]
+    env: dict[str, str]
+    docker: str
+
+    def compose(
+        self, *args: str, timeout: float = 300, check: bool = True
+    ) -> subprocess.CompletedProcess[str]:
+        files = [a for f in self.files for a in ("-f", str(f))]
+        return run(self.docker, "compose", "-p", self.name, *files, *args,
+                   timeout=timeout, env=self.env, check=check)  # fmt: skip
+
+    def container(self, service: str) -> str:
+        return f"{self.name}-{service}-1"
+
+    def inspect(self, service: str) -> dict:
+        res = run(self.docker, "inspect", self.container(service), env=self.env)
+        return json.loads(res.stdout)[0]
+
+    def health(self, service: str) -> str:
+        """Run the image's HEALTHCHECK now (podman) and read the status the engine records."""
+        self.engine.podman("healthcheck", "run", self.container(service), check=False)
+        res = run(self.docker, "inspect", "--format", "{{.State.Health.Status}}",
+                  self.container(service), env=self.env)  # fmt: skip
+        return res.stdout.strip()
+
+    def left_behind(self) -> dict[str, list[str]]:
+        """Containers, networks and volumes of this project still on the engine."""
+        label = f"label=com.docker.compose.project={self.name}"
+        out = {}
+        for kind, cmd in (
+            ("containers", ["ps", "-a", "--filter", label, "--format", "{{.Names}}"]),
+            ("networks", ["network", "ls", "--filter", label, "--format", "{{.Name}}"]),
+            ("volumes", ["volume", "ls", "--filter", label, "--format", "{{.Name}}"]),
+        ):
+            out[kind] = self.engine.podman(*cmd).stdout.split()
+        return out
+
+
+@pytest.fixture
+def project(engine: Engine, runtime_image: str, tmp_path: Path) -> Iterator[Project]:  # noqa: F811
+    binary = compose_binary()
+    docker = shutil.which("docker")
+    require(binary is not None, "compose-go is not installed (the deploy extra)")
+    require(docker is not None, "no docker CLI on PATH")
+    plugins = tmp_path / "docker" / "cli-plugins"
+    plugins.mkdir(parents=True)
+    (plugins / "docker-compose").symlink_to(binary)
+    env = {
+        **engine.env,
+        "DOCKER_HOST": engine.docker_host(),
+        "DOCKER_CONFIG": str(tmp_path / "docker"),
+        "DAT_IMAGE": runtime_image,
+        "DAT_ROUTER_PORT": str(_free_port()),
+    }
+    p = Project(engine, f"dattest{os.getpid()}", (COMPOSE,), env, docker)
+    try:
+        yield p
+    finally:
+        p.compose("down", "-v", "--timeout", "10", check=False)
+
+
+def _trace(out: Path, steps: int) -> dict[str, np.ndarray]:
+    t = pq.read_table(out / "trace.parquet")
+    return {c: t.column(c).to_numpy().reshape(steps, 4) for c in ("x", "r", "r_hat")}
+
+
+def _exited(p: Project, service: str) -> bool:
+    return p.inspect(service)["State"]["Status"] == "exited"
+
+
+def test_compose_up_runs_the_paper_example_and_down_leaves_nothing(
+    project: Project, tmp_path: Path, capsys
+) -> None:
+    p, steps, seed = project, 8000, 5
+    p.env["DAT_RUN_SET"] = json.dumps([f"run.steps={steps}", f"run.seed={seed}"])
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    healthy: set[str] = set()
+
+    def check(s: str) -> None:
+        status = p.health(s)
+        assert status != "unhealthy", f"{s} unhealthy: {p.inspect(s)['State']}"
+        if status == "healthy":
+            healthy.add(s)
+        else:
+            assert not _exited(p, s), f"{s} exited before it was ever healthy"
+
+    def all_healthy() -> bool:
+        # all at once: the run must not end before each has been checked
+        with ThreadPoolExecutor(len(SERVICES)) as pool:
+            list(pool.map(check, [s for s in SERVICES if s not in healthy]))
+        return len(healthy) == len(SERVICES)
+
+    wait_for(all_healthy, 300, "every container healthy", every=0.5)
+    agents = [s for s in SERVICES if s.startswith("agent")]
+    state = p.inspect("agent-0")["State"]
+    rss_mb = 0.0
+    status = Path(f"/proc/{state['Pid']}/status")
+    if state["Running"] and status.exists():
+        rss_mb = next(
+            int(line.split()[1]) / 1024 for line in status.read_text().splitlines()
+            if line.startswith("VmRSS:")
+        )  # fmt: skip
+    wait_for(lambda: all(_exited(p, s) for s in [*agents, "monitor"]), 900, "the run's end", 2.0)
+    for s in [*agents, "monitor"]:
+        code = p.inspect(s)["State"]["ExitCode"]
+        assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
+    assert p.inspect("router")["State"]["Running"]  # restart: unless-stopped; down stops it
+
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["source"] == "run" and summary["complete"] is True
+    got = _trace(out, steps)
+    sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(got["r"], sim.r[:, 0], atol=1e-12, rtol=0)
+    np.testing.assert_allclose(got["r_hat"], sim.r_hat[:, 0], atol=1e-9, rtol=0)
+
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
+    with capsys.disabled():
+        print(f"\n[compose] agent 0 container RSS while running: {rss_mb:.0f} MB")
+
+
+def test_a_monitor_whose_viewer_is_absent_exits_0_with_its_results(tmp_path: Path) -> None:
+    """The dashboard override's monitor without its viewer: the run and the results go on, the
+    sink drops the dashboard data instead of flushing it (said in one line), exit status 0."""
+    out = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "dat_runtime", "run", "--steps", "40", "--out", str(out),
+         "--rerun", "connect rerun+http://viewer.invalid:9876/proxy"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    said = res.stdout + res.stderr
+    assert res.returncode == 0, said
+    assert "viewer at rerun+http://viewer.invalid:9876/proxy is not reachable" in said
+    assert "Flush timed out" not in said  # no flush was waited out
+    assert (out / "trace.parquet").is_file()
+
+
+def _pid1(p: Project, service: str) -> int:
+    return int(p.inspect(service)["State"]["Pid"])
+
+
+def test_a_frozen_agent_container_is_unhealthy_and_healthy_again_after_sigcont(
+    project: Project,
+) -> None:
+    """Under the realtime clock: SIGSTOP of agent 3's PID 1 from the host, past the Zenoh lease
+    and past its heartbeat's promise.  The engine's health check reports it unhealthy while
+    the others stay healthy; after SIGCONT it is healthy again and every agent finishes."""
+    p = project
+    start_at = time.time() + 45  # every process of a realtime run starts its clock together
+    p.env["DAT_RUN_SET"] = json.dumps(
+        ["run.steps=3000", "runtime.clock='realtime'", f"runtime.start_at={start_at}"]
+    )
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    agents = [s for s in SERVICES if s.startswith("agent")]
+
+    def running(service: str) -> bool:
+        res = p.engine.podman("exec", p.container(service), "cat", "/tmp/dat-heartbeat.json",
+                              check=False)  # fmt: skip
+        return res.returncode == 0 and json.loads(res.stdout)["phase"] == "running"
+
+    wait_for(lambda: all(running(s) for s in agents), 300, "every agent's loop running", 1.0)
+    pid = _pid1(p, "agent-3")
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        # unhealthy once its promise has passed: the status the engine records says so
+        wait_for(lambda: p.health("agent-3") == "unhealthy", 60, "agent 3 unhealthy", 0.5)
+        time.sleep(config.load(None, []).runtime.lease_ms / 1000)  # past the Zenoh lease too
+        for s in ("agent-0", "agent-1", "agent-2", "router", "monitor"):
+            assert p.health(s) == "healthy", s
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    wait_for(lambda: p.health("agent-3") == "healthy", 60, "agent 3 healthy again", 0.5)
+    wait_for(lambda: all(_exited(p, s) for s in [*agents, "monitor"]), 600, "the run's end", 2.0)
+    for s in [*agents, "monitor"]:
+        code = p.inspect(s)["State"]["ExitCode"]
+        assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
+
+
+def test_kube_play_runs_the_router_deployment_and_refuses_the_statefulset_and_job(
+    engine: Engine,  # noqa: F811
+    runtime_image: str,  # noqa: F811
+) -> None:
+    """``podman kube play`` on deploy/k8s/: it plays the ConfigMap and the router's Deployment
+    (its pod runs the runtime image and the engine reports it healthy, its liveness probe being
+    the image's health command); it has no StatefulSet (the agents) and no Job (the monitor): it
+    refuses those files, which stay checked by kubernetes-validate (tests/test_deploy.py)."""
+    k8s = ROOT / "deploy" / "k8s"
+    for name in ("agents.yaml", "monitor.yaml"):
+        res = engine.podman("kube", "play", str(k8s / name), check=False)
+        assert res.returncode != 0 and "does not contain any supported kube kind" in res.stderr
+    played = [str(k8s / "config.yaml"), str(k8s / "router.yaml")]
+    try:
+        for f in played:
+            engine.podman("kube", "play", f, timeout=300)
+        (name,) = engine.podman(
+            "ps", "--filter", "label=io.kubernetes.pod.name", "--format", "{{.Names}}",
+            "--filter", "name=dat-router",
+        ).stdout.split()  # fmt: skip
+        assert engine.podman("inspect", name, "--format", "{{.ImageName}}").stdout.strip() in (
+            runtime_image,
+            "dat-runtime:runtime",
+        )
+
+        def healthy() -> bool:
+            engine.podman("healthcheck", "run", name, check=False)
+            status = engine.podman("inspect", name, "--format", "{{.State.Health.Status}}")
+            return status.stdout.strip() == "healthy"
+
+        wait_for(healthy, 120, "the router pod healthy", 1.0)
+    finally:
+        for f in reversed(played):
+            engine.podman("kube", "down", f, check=False)
+    assert engine.podman("pod", "ps", "-q").stdout.strip() == ""
+
+
+_PROBE = """
+import socket, sys
+s = socket.socket()
+s.settimeout(3.0)
+try:
+    s.connect((sys.argv[1], 8000))
+except OSError as err:
+    print(f"no connection: {type(err).__name__}")
+else:
+    print("connected")
+"""
+
+
+def test_two_sites_joined_by_the_router(project: Project, tmp_path: Path) -> None:
+    """deploy/compose.sites.yaml: site A (agents 0, 1) and site B (agents 2, 3, the monitor) on
+    two bridge networks, the router on both.  A container of site A cannot open a TCP connection
+    to one of site B (one of site B can, the control), and the run, every message between the
+    sites through the router, equals the simulator to 1e-9."""
+    p, steps, seed = project, 1500, 9
+    p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
+    p.env["DAT_RUN_SET"] = json.dumps([f"run.steps={steps}", f"run.seed={seed}"])
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    nets = p.inspect("router")["NetworkSettings"]["Networks"]
+    assert sorted(nets) == [f"{p.name}_site-a", f"{p.name}_site-b"]
+    ip_b = p.inspect("agent-2")["NetworkSettings"]["Networks"][f"{p.name}_site-b"]["IPAddress"]
+    listener = subprocess.Popen(
+        ["podman", "exec", p.container("agent-2"), "python3", "-m", "http.server", "8000"],
+        env=p.engine.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+
+        def probe(service: str) -> str:
+            res = p.engine.podman("exec", p.container(service), "python3", "-c", _PROBE, ip_b)
+            return res.stdout.strip()
+
+        wait_for(lambda: probe("agent-3") == "connected", 60, "site B's control connection")
+        assert probe("agent-0").startswith("no connection")
+        assert probe("agent-1").startswith("no connection")
+    finally:
+        listener.terminate()
+        listener.wait(timeout=30)
+    agents = [s for s in SERVICES if s.startswith("agent")]
+    wait_for(lambda: all(_exited(p, s) for s in [*agents, "monitor"]), 900, "the run's end", 2.0)
+    for s in [*agents, "monitor"]:
+        code = p.inspect(s)["State"]["ExitCode"]
+        assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    got = _trace(out, steps)
+    sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
+
+
+def _said(res: subprocess.CompletedProcess[str]) -> list[str]:
+    """The container's own stderr lines (podman's log lines, ``time=…``, left out)."""
+    return [line for line in res.stderr.splitlines() if line and not line.startswith("time=")]
+
+
+@pytest.mark.parametrize("case", ["unset DAT_ID", "unresolvable router", "unwritable results"])
+def test_bad_input_in_a_container_is_one_line_and_status_2(
+    engine: Engine,  # noqa: F811
+    runtime_image: str,  # noqa: F811
+    tmp_path: Path,
+    case: str,
+) -> None:
+    client = ["-e", "DAT_ZENOH_MODE=client", "-e", "DAT_CONNECT=tcp/router.invalid:7447",
+              "-e", "DAT_SET=runtime.ready_timeout_s=3"]  # fmt: skip
+    if case == "unset DAT_ID":
+        argv, expect = ["agent"], "error: agent id: give --id or DAT_ID"
+    elif case == "unresolvable router":
+        argv = [*client, "-e", "DAT_ID=0", runtime_image, "agent"]
+        expect = "error: agent 0: opening the Zenoh session failed (connect endpoints: "
+        expect += "tcp/router.invalid:7447)"
+    else:
+        results = tmp_path / "results"  # owned by root, not writable by the image's uid 10001
+        results.mkdir(mode=0o755)
+        argv = ["-v", f"{results}:/results", "-e", "DAT_OUT=/results/run", *client,
+                runtime_image, "monitor"]  # fmt: skip
+        expect = "error: --out /results/run: cannot write there"
+    if argv[0] == "agent":
+        argv = [runtime_image, *argv]
+    res = engine.podman("run", "--rm", *argv, check=False, timeout=300)
+    lines = _said(res)
+    assert res.returncode == 2, res.stderr
+    assert len([line for line in lines if line.startswith("error:")]) == 1, lines
+    assert lines[-1].startswith(expect), lines
+    assert "Traceback" not in res.stderr
