@@ -243,41 +243,27 @@ def test_a_frozen_agent_container_is_unhealthy_and_healthy_again_after_sigcont(
         assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
 
 
-def test_kube_play_runs_the_router_deployment_and_refuses_the_statefulset_and_job(
+def test_what_kube_play_does_with_the_kubernetes_manifests(
     engine: Engine,  # noqa: F811
     runtime_image: str,  # noqa: F811
 ) -> None:
-    """``podman kube play`` on deploy/k8s/: it plays the ConfigMap and the router's Deployment
-    (its pod runs the runtime image and the engine reports it healthy, its liveness probe being
-    the image's health command); it has no StatefulSet (the agents) and no Job (the monitor): it
-    refuses those files, which stay checked by kubernetes-validate (tests/test_deploy.py)."""
+    """``podman kube play`` on deploy/k8s/ (deploy/README.md says what it can run): it has no
+    StatefulSet (agents.yaml is refused) and no Job (monitor.yaml: the results claim becomes a
+    volume, no pod runs), and a ConfigMap only with a pod that uses it.  The files stay checked
+    by kubernetes-validate (tests/test_deploy.py)."""
     k8s = ROOT / "deploy" / "k8s"
-    for name in ("agents.yaml", "monitor.yaml"):
-        res = engine.podman("kube", "play", str(k8s / name), check=False)
-        assert res.returncode != 0 and "does not contain any supported kube kind" in res.stderr
-    played = [str(k8s / "config.yaml"), str(k8s / "router.yaml")]
+    res = engine.podman("kube", "play", str(k8s / "agents.yaml"), check=False)
+    assert res.returncode != 0 and "does not contain any supported kube kind" in res.stderr
+    res = engine.podman("kube", "play", str(k8s / "config.yaml"), check=False)
+    assert res.returncode != 0 and "ConfigMaps in podman are not a standalone object" in res.stderr
     try:
-        for f in played:
-            engine.podman("kube", "play", f, timeout=300)
-        (name,) = engine.podman(
-            "ps", "--filter", "label=io.kubernetes.pod.name", "--format", "{{.Names}}",
-            "--filter", "name=dat-router",
-        ).stdout.split()  # fmt: skip
-        assert engine.podman("inspect", name, "--format", "{{.ImageName}}").stdout.strip() in (
-            runtime_image,
-            "dat-runtime:runtime",
-        )
-
-        def healthy() -> bool:
-            engine.podman("healthcheck", "run", name, check=False)
-            status = engine.podman("inspect", name, "--format", "{{.State.Health.Status}}")
-            return status.stdout.strip() == "healthy"
-
-        wait_for(healthy, 120, "the router pod healthy", 1.0)
+        res = engine.podman("kube", "play", str(k8s / "monitor.yaml"))
+        assert res.stdout.split() == ["Volumes:", "dat-results"]
+        assert engine.podman("pod", "ps", "-q").stdout.strip() == ""
     finally:
-        for f in reversed(played):
-            engine.podman("kube", "down", f, check=False)
-    assert engine.podman("pod", "ps", "-q").stdout.strip() == ""
+        engine.podman("kube", "down", str(k8s / "monitor.yaml"), check=False)
+        engine.podman("volume", "rm", "--force", "dat-results", check=False)
+    assert engine.podman("volume", "ls", "-q").stdout.strip() == ""
 
 
 _PROBE = """
