@@ -44,6 +44,10 @@ RUN /opt/dat/bin/python -m pip uninstall --yes --quiet setuptools pip \
     && /opt/dat/bin/python -c "import pyarrow.parquet, zenoh, dat_runtime.cli"
 
 FROM build AS build-full
+# build arguments are per stage: the package source again
+ARG PIP_INDEX_URL
+ARG PIP_FIND_LINKS
+ARG PIP_NO_INDEX
 RUN /opt/dat/bin/pip install --no-cache-dir --disable-pip-version-check '/src[full]' \
     && /opt/dat/bin/dat-runtime --version
 

@@ -147,7 +147,7 @@ class Engine:
 
     def _context(self) -> Path:
         """What the Dockerfile copies, plus a wheelhouse of every dependency (full included)."""
-        context = BUILD / "context"
+        context = BUILD / f"context-{os.getpid()}"  # one per session: sessions may overlap
         shutil.rmtree(context, ignore_errors=True)
         context.mkdir()
         for name in ("Dockerfile", ".dockerignore", "pyproject.toml", "README.md"):

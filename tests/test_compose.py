@@ -263,6 +263,7 @@ def test_what_kube_play_does_with_the_kubernetes_manifests(
     finally:
         engine.podman("kube", "down", str(k8s / "monitor.yaml"), check=False)
         engine.podman("volume", "rm", "--force", "dat-results", check=False)
+        engine.podman("network", "rm", "--force", "podman-default-kube-network", check=False)
     assert engine.podman("volume", "ls", "-q").stdout.strip() == ""
 
 
