@@ -6,7 +6,7 @@ by arithmetic.  These kernels fuse them: :func:`step_rows` does, for each row i 
 
 1. Σ_j θ_ij(m) a_ij (x̂_i − x̂_j) over the delivered links of i (eq3-2, the consensus term),
 2. the decision u(m+τ) of eq4-1, every stage at once,
-3. the plant x(m+1) = x(m) + u(m) (eq4-5) and the τ-step delay line push (DESIGN §2),
+3. the plant x(m+1) = x(m) + u(m) (eq4-5) and the τ-step delay line push (docs/design.md §2),
 4. the state predictor for the next step, x̂(m+2|m+1) (eq4-2) and x̂(m+1+τ|m+1) (eq4-3),
 
 writing the next step's predictions into a second buffer, since step m's are still read by the

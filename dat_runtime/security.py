@@ -223,7 +223,7 @@ def _tls(layout: Layout, name: str, side: str) -> dict[str, Any]:
         "root_ca_certificate": str(layout.cert(CA)),
         f"{side}_certificate": str(layout.cert(name)),
         f"{side}_private_key": str(layout.key(name)),
-        # without it a client silently sends no certificate (NOTES.md)
+        # without it a client silently sends no certificate (docs/runtime.md, "Platform facts")
         "enable_mtls": True,
         "verify_name_on_connect": True,
         "close_link_on_expiration": True,

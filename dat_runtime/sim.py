@@ -7,8 +7,8 @@ matrix, so the work is proportional to the links that carry a packet, and no den
 ever formed.
 
 The per-step order and every equation are those of :class:`dat_runtime.core.agent.AgentCore`
-(DESIGN §2); the drop and noise draws are the same counter-based values (DESIGN §3), so trial 0 of a
-run equals the per-agent network with the same seed.
+(docs/design.md §2); the drop and noise draws are the same counter-based values
+(docs/design.md §3), so trial 0 of a run equals the per-agent network with the same seed.
 
 Beyond the paper, the simulator models what the fault shim can inject on top of θ
 (:mod:`dat_runtime.transport.shim`, docs/beyond-the-paper.md) with the shim's own draws: a
@@ -210,8 +210,9 @@ class _State:
 class _NumpyEngine:
     """The step in numpy array operations, one pass over the arrays each.
 
-    The draws are pure functions of the step (DESIGN §3), so a second thread prepares step m+1's
-    delivered links L̃(m+1) and noise while this one computes step m (numpy releases the GIL).
+    The draws are pure functions of the step (docs/design.md §3), so a second thread prepares
+    step m+1's delivered links L̃(m+1) and noise while this one computes step m (numpy releases
+    the GIL).
     """
 
     def __init__(

@@ -1,4 +1,4 @@
-"""One agent's local computation (DESIGN §2): Kalman filter, predictors, decision, plant.
+"""One agent's local computation (docs/design.md §2): Kalman filter, predictors, decision, plant.
 
 An :class:`AgentCore` is pure: it gets its measurement and its neighbours' predictions from whoever
 drives it (the in-process network, an agent process over Zenoh, a scripted test) and returns what to
@@ -38,7 +38,7 @@ class AgentCore:
         """``kalman``: ``filterpy`` (default) or ``numpy`` (the same eq4-4 without SciPy).
 
         ``command``: the τ-step command channel decisions go through to the plant (a fault shim's
-        ``command``, DESIGN §3); by default the agent has its own.
+        ``command``, docs/design.md §3); by default the agent has its own.
         """
         i = agent_id
         self.id = i

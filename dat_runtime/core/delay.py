@@ -1,4 +1,5 @@
-"""The τ-step command channel: decisions are applied τ steps after they are made (DESIGN §2).
+"""The τ-step command channel: decisions are applied τ steps after they are made
+(docs/design.md §2).
 
 At step m the line holds the τ decisions already made but not yet applied, u(m) … u(m+τ−1).
 ``applied`` is u(m), the input the plant applies now (eq4-5); ``push(u(m+τ))`` stores the new

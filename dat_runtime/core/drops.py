@@ -1,4 +1,4 @@
-"""Bernoulli packet drops θ_ij(m) of eq3-2, drawn counter-based (DESIGN §3).
+"""Bernoulli packet drops θ_ij(m) of eq3-2, drawn counter-based (docs/design.md §3).
 
 θ_ij(m) = 1 means agent i receives agent j's step-m prediction; it is 0 with probability p_ij.
 

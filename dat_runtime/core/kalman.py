@@ -5,8 +5,9 @@ Two implementations of the same equations:
 - :class:`ScalarKalman` — one agent, on filterpy's ``KalmanFilter`` (what an agent process runs);
 - :func:`kalman_step` — all agents and trials at once in numpy (what the simulator runs).
 
-Tests hold them equal step by step.  Time convention (DESIGN §2): r̂_i(0), p_i(0) are the configured
-initial estimates; for m ≥ 1 the filter predicts with v_i(m−1), φ_i and updates with z_i(m).
+Tests hold them equal step by step.  Time convention (docs/design.md §2): r̂_i(0), p_i(0) are
+the configured initial estimates; for m ≥ 1 the filter predicts with v_i(m−1), φ_i and updates
+with z_i(m).
 """
 
 from __future__ import annotations

@@ -4,8 +4,9 @@ The known input v_i is a :class:`Schedule`: a sum of windows (constant over [sta
 exponentially decaying terms.  Every schedule has a finite total Σ_k v_i(k), so E[r_i(k)] converges
 to r_i* = r_i(0) + Σ_k v_i(k), as Assumption ass2(i) asks.
 
-:class:`ReferenceModel` draws w and ϑ counter-based (DESIGN §3) for any batch of (trial, agent)
-rows, so a single agent (a batch of one) and the simulator produce identical references.
+:class:`ReferenceModel` draws w and ϑ counter-based (docs/design.md §3) for any batch of
+(trial, agent) rows, so a single agent (a batch of one) and the simulator produce identical
+references.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Counter-based random draws: every draw is a pure function of (seed, trial, channel, ids, step).
 
-DESIGN §3: packet drops θ_ij(m) and noise draws w_i(k), ϑ_i(k) are not taken from a shared
+docs/design.md §3: packet drops θ_ij(m) and noise draws w_i(k), ϑ_i(k) are not taken from a shared
 sequential stream.  Each value is a hash of its coordinates, so an agent process, the in-process
 network and the vectorised simulator compute the same θ and the same noise without talking.
 

@@ -1,5 +1,5 @@
 """Transport layer: the Transport interface, the wire codec and keys, in-process and Zenoh
-transports, and the fault shim (DESIGN §3, §4).
+transports, and the fault shim (docs/design.md §3, §4).
 
 Importing this package does not import ``zenoh`` (so the simulator and forking code stay safe);
 ``ZenohTransport`` and ``make_config`` are loaded on first access.

@@ -1,4 +1,5 @@
-"""The Transport interface an agent uses each step, and the per-link counters (DESIGN §3, §4).
+"""The Transport interface an agent uses each step, and the per-link counters
+(docs/design.md §3, §4).
 
 An agent's step m, whatever carries the messages (in-process hub, Zenoh, a fault shim around
 either)::

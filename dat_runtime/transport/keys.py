@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a run: the one place that builds and parses them (DESIGN §4).
+"""Zenoh key expressions of a run: the one place that builds and parses them (docs/design.md §4).
 
 Layout, for a run named ``<run>`` and agent id ``<i>`` (a non-negative decimal integer)::
 

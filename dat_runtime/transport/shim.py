@@ -1,6 +1,6 @@
 """Fault shim: wraps any Transport; the paper's input delay and packet drops live here.
 
-DESIGN §3.  Two kinds of channel pass through the shim, so the same agent code runs clean or
+docs/design.md §3.  Two kinds of channel pass through the shim, so the same agent code runs clean or
 faulty:
 
 - the **command channel** (decision → plant): ``command``, a τ-step delay line
