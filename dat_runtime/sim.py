@@ -43,8 +43,7 @@ _CHUNK = 256  # steps of the input schedule tabulated at a time
 # The compiled engine splits the rows over the cores from this many stage entries (rows × n) on;
 # below it, one thread.  A step of a small problem takes microseconds, less than handing work to
 # another thread, and on a busy machine each step's wait for a descheduled worker can cost a
-# scheduler time slice: the paper example (4 rows) took 45 s instead of 0.1 s for 3,000 steps in
-# 12 of 64 test runs beside two busy processes, and in none of 12 on one thread.
+# whole scheduler time slice, so a small problem must never wait for a second thread.
 _PARALLEL_FROM = 2048
 
 
