@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.core import theory
-from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+from dat_runtime.testing import free_tcp_ports, loopback
 
 from .conftest import paper
 from .conftest import stop as _stop

@@ -16,7 +16,7 @@ import pytest
 from dat_runtime import settings
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.health import GRACE_S, Heartbeat, check
-from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+from dat_runtime.testing import free_tcp_ports, loopback
 
 from .conftest import wait_for
 

@@ -27,8 +27,9 @@ from cryptography.x509.oid import NameOID
 
 from dat_runtime import security
 from dat_runtime.sim import simulate
+from dat_runtime.testing import free_tcp_ports
 from dat_runtime.transport import codec, keys
-from dat_runtime.transport.zenoh_transport import free_tcp_ports, make_config
+from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop
 from .test_run import cli, start

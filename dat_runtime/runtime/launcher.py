@@ -47,7 +47,7 @@ from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.settings import is_settings_variable
-from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
+from dat_runtime.testing import free_tcp_ports, loopback
 
 __all__ = ["RESTART_POLICIES", "Launch", "check_policy", "launch"]
 

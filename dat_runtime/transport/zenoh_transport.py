@@ -103,7 +103,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -122,33 +121,12 @@ from dat_runtime.transport.base import Inbox, LinkCounters
 __all__ = [
     "Mode",
     "make_config",
-    "loopback",
-    "free_tcp_ports",
     "ZenohTransport",
 ]
 
 Mode = Literal["peer", "client", "router"]
 
 _ANSWER_DEPTH = 4  # predictions an agent's answer holds: its last ones
-
-
-def loopback(port: int) -> str:
-    """The loopback TCP endpoint ``tcp/127.0.0.1:<port>``."""
-    return f"tcp/127.0.0.1:{int(port)}"
-
-
-def free_tcp_ports(count: int) -> list[int]:
-    """``count`` distinct TCP ports on 127.0.0.1 that were free a moment ago (tests, benches)."""
-    socks: list[socket.socket] = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
