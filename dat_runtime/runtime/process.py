@@ -50,6 +50,7 @@ from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.shim import FaultShim, GilbertElliott
+from dat_runtime.transport.zenoh_errors import undeclare, zenoh_errors
 from dat_runtime.transport.zenoh_transport import Mode as ZMode
 from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
@@ -199,18 +200,17 @@ def open_session(net: Network, lease_ms: int | None, wait_s: float, who: str = "
     config = net.zenoh_config(lease_ms, ATTEMPT_MS)
     client = json.loads(config.get_json("mode")) == "client"
     deadline = time.monotonic() + wait_s
+    prefix = f"{who}: " if who else ""
     waited = False
     while True:
+        endpoints = ", ".join(_endpoints(config, "connect/endpoints")) or "none"
         try:
-            session = zenoh.open(config)
-        except zenoh.ZError as e:
-            endpoints = ", ".join(_endpoints(config, "connect/endpoints")) or "none"
+            context = f"{prefix}opening the Zenoh session failed (connect endpoints: {endpoints})"
+            with zenoh_errors(TransportError, context):
+                session = zenoh.open(config)
+        except TransportError:
             if not client or time.monotonic() >= deadline:
-                prefix = f"{who}: " if who else ""
-                raise TransportError(
-                    f"{prefix}opening the Zenoh session failed (connect endpoints: {endpoints}): "
-                    f"{e}"
-                ) from None
+                raise
             if not waited:
                 _say(f"waiting for a Zenoh router at {endpoints} (up to {wait_s:.0f} s)")
                 waited = True
@@ -749,7 +749,7 @@ def monitor_main(
                 else:
                     time.sleep(0.005)
         take()
-        _undeclare_all(token, live, sub)
+        undeclare(token, live, sub)
     except BaseException:
         if feed is not None:
             feed.sink.stop_viewer()
@@ -916,14 +916,6 @@ class _Refill:
             )
 
 
-def _undeclare_all(*objs: Any) -> None:
-    for obj in objs:
-        try:
-            obj.undeclare()
-        except zenoh.ZError:
-            pass
-
-
 class _DashboardFeed:
     """Streams the monitor's completed steps to a Rerun sink, a batch at a time."""
 
@@ -1030,10 +1022,8 @@ def router_main(
             config_file=net.config_file,
         )
     listening = ", ".join(_endpoints(config, "listen/endpoints"))
-    try:
+    with zenoh_errors(TransportError, f"the router cannot listen on {listening}"):
         session = zenoh.open(config)
-    except zenoh.ZError as e:
-        raise TransportError(f"the router cannot listen on {listening}: {e}") from None
     try:
         try:
             if announce:

@@ -117,6 +117,7 @@ from numpy.typing import NDArray
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.base import Inbox, LinkCounters
+from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
 
 __all__ = [
     "Mode",
@@ -130,10 +131,8 @@ _ANSWER_DEPTH = 4  # predictions an agent's answer holds: its last ones
 
 
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
-    try:
+    with zenoh_errors(ConfigError, f"zenoh config {key} = {value!r}"):
         config.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as e:
-        raise ConfigError(f"zenoh config {key} = {value!r}: {e}") from None
 
 
 def make_config(
@@ -173,10 +172,8 @@ def make_config(
     if mode not in ("peer", "client", "router", None):
         raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
     if config_file is not None:
-        try:
+        with zenoh_errors(ConfigError, f"zenoh config file {config_file}"):
             config = zenoh.Config.from_file(str(config_file))
-        except zenoh.ZError as e:
-            raise ConfigError(f"zenoh config file {config_file}: {e}") from None
     else:
         config = zenoh.Config()
     if mode is None:
@@ -308,47 +305,48 @@ class ZenohTransport:
         fifo = zenoh.handlers.FifoChannel
         block = zenoh.CongestionControl.BLOCK
         try:
-            self._subs = {
-                j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
-                for j in nb
-            }
-            if measurements:
-                self._meas_sub = session.declare_subscriber(
-                    keys.measurement(run, agent), fifo(capacity)
+            with zenoh_errors(TransportError, f"agent {agent}: declaring Zenoh entities failed"):
+                self._subs = {
+                    j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                    for j in nb
+                }
+                if measurements:
+                    self._meas_sub = session.declare_subscriber(
+                        keys.measurement(run, agent), fifo(capacity)
+                    )
+                self._live_sub = session.liveliness().declare_subscriber(
+                    keys.all_alive(run), self._on_liveliness, history=True
                 )
-            self._live_sub = session.liveliness().declare_subscriber(
-                keys.all_alive(run), self._on_liveliness, history=True
-            )
-            self._pub = session.declare_publisher(
-                keys.predicted(run, agent), congestion_control=block
-            )
-            # a ring, not a FIFO: the agent reads acks only at the end, and a full FIFO would
-            # block the session's receiving thread; the newest ack says all
-            self._ack_sub = session.declare_subscriber(
-                keys.ack(run, agent), zenoh.handlers.RingChannel(4)
-            )
-            self._tel_pub = zenoh.ext.declare_advanced_publisher(
-                session,
-                keys.telemetry(run, agent),
-                congestion_control=block,
-                cache=zenoh.ext.CacheConfig(
-                    max_samples=telemetry_cache,
-                    # a reply dropped under load would be a hole in a restarted monitor's trace
-                    replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
-                ),
-                # periodic, not sporadic: after the agent's last batch it still tells a monitor
-                # that came back how far it got, so a missing tail is asked for
-                sample_miss_detection=zenoh.ext.MissDetectionConfig(
-                    heartbeat=heartbeat_s, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            )
-            self._latest_key = keys.latest(run, agent)
-            self._queryable = session.declare_queryable(self._latest_key, self._answer)
-            self._token = session.liveliness().declare_token(keys.alive(run, agent))
-        except zenoh.ZError as e:
+                self._pub = session.declare_publisher(
+                    keys.predicted(run, agent), congestion_control=block
+                )
+                # a ring, not a FIFO: the agent reads acks only at the end, and a full FIFO would
+                # block the session's receiving thread; the newest ack says all
+                self._ack_sub = session.declare_subscriber(
+                    keys.ack(run, agent), zenoh.handlers.RingChannel(4)
+                )
+                self._tel_pub = zenoh.ext.declare_advanced_publisher(
+                    session,
+                    keys.telemetry(run, agent),
+                    congestion_control=block,
+                    cache=zenoh.ext.CacheConfig(
+                        max_samples=telemetry_cache,
+                        # a reply dropped under load would be a hole in a restarted monitor's trace
+                        replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
+                    ),
+                    # periodic, not sporadic: after the agent's last batch it still tells a monitor
+                    # that came back how far it got, so a missing tail is asked for
+                    sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                        heartbeat=heartbeat_s, sporadic_heartbeat=None
+                    ),
+                    publisher_detection=True,
+                )
+                self._latest_key = keys.latest(run, agent)
+                self._queryable = session.declare_queryable(self._latest_key, self._answer)
+                self._token = session.liveliness().declare_token(keys.alive(run, agent))
+        except TransportError:
             self.close()
-            raise TransportError(f"agent {agent}: declaring Zenoh entities failed: {e}") from None
+            raise
 
     @classmethod
     def open(cls, config: zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -357,10 +355,8 @@ class ZenohTransport:
         Keyword arguments are those of the constructor (``run``, ``agent``, ``neighbours``,
         ``n``, ...).
         """
-        try:
+        with zenoh_errors(TransportError, "opening the Zenoh session failed"):
             session = zenoh.open(config)
-        except zenoh.ZError as e:
-            raise TransportError(f"opening the Zenoh session failed: {e}") from None
         try:
             return cls(session, own_session=True, **kwargs)
         except BaseException:
@@ -610,7 +606,7 @@ class ZenohTransport:
     def _tokens_present(self, timeout: float) -> set[int]:
         """The neighbours whose liveliness token a (complete) liveliness query finds."""
         found: set[int] = set()
-        try:
+        with session_gone():  # the session is closing
             replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
             for reply in replies:
                 if reply.ok is None:
@@ -621,8 +617,6 @@ class ZenohTransport:
                     continue
                 if j in self._counters:
                     found.add(j)
-        except zenoh.ZError:
-            pass  # the session is closing
         return found
 
     def start_at(self, step: int) -> None:
@@ -816,23 +810,19 @@ class ZenohTransport:
                 answers.append((j, None, asked))
                 inbox.put(None)
 
-        try:
+        with session_gone():  # the session is closing: nothing to ask any more
             self._session.get(
                 keys.latest(self._run, j),
                 zenoh.handlers.Callback(on_reply, on_done),
                 consolidation=zenoh.ConsolidationMode.NONE,  # every payload, not the newest
                 timeout=max(1.0, 5 * self._ask_every),
             )
-        except zenoh.ZError:
-            pass  # the session is closing: nothing to ask any more
 
     def _answer(self, query: zenoh.Query) -> None:
         """Queryable callback (a Zenoh thread): reply with the newest predictions put, if any."""
-        try:
+        with session_gone():  # the querier or this session went away
             for payload in list(self._latest):
                 query.reply(self._latest_key, payload)
-        except zenoh.ZError:
-            pass  # the querier or this session went away
 
     def _take_answers(self) -> None:
         answers = self._answers
@@ -889,12 +879,8 @@ class ZenohTransport:
             return
         self._closed = True
         names = ("_token", "_queryable", "_pub", "_tel_pub", "_live_sub", "_meas_sub", "_ack_sub")
-        for name in names:
-            obj = getattr(self, name, None)
-            if obj is not None:
-                _undeclare(obj)
-        for sub in getattr(self, "_subs", {}).values():
-            _undeclare(sub)
+        undeclare(*(getattr(self, name, None) for name in names))
+        undeclare(*getattr(self, "_subs", {}).values())
         if self._own_session:
             self._session.close()
 
@@ -903,10 +889,3 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _undeclare(obj: Any) -> None:
-    try:
-        obj.undeclare()
-    except zenoh.ZError:
-        pass  # the session is already closed: nothing left to release
