@@ -27,11 +27,13 @@ from dataclasses import dataclass
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
 from dat_runtime.runtime.clock import Clock
-from dat_runtime.runtime.health import Heartbeat
+from dat_runtime.runtime.health import Heartbeat, NullHeartbeat
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
 from dat_runtime.transport.base import Inbox, LinkCounters, Transport, total
 
 __all__ = ["AgentResult", "run_agent"]
+
+NO_HEARTBEAT = NullHeartbeat()
 
 
 @dataclass
@@ -53,7 +55,7 @@ def run_agent(
     steps: int,
     stop: threading.Event | None = None,
     telemetry_every: int = 1,
-    heartbeat: Heartbeat | None = None,
+    heartbeat: Heartbeat | NullHeartbeat = NO_HEARTBEAT,
     start: int = 0,
 ) -> AgentResult:
     """Run steps ``start`` … ``steps − 1`` (or until ``stop`` is set); returns what was done.
@@ -88,7 +90,7 @@ def run_agent(
     read, predict, advance = sensor.read, core.predict, sensor.advance
     publish, collect, decide = transport.publish, transport.collect, core.decide_and_apply
     deadline, add = clock.deadline, batch.add
-    beat = heartbeat.step if heartbeat is not None else None
+    beat = heartbeat.step
     inbox: Inbox = {}  # the last step's, counted once the next prediction is out
     try:
         for m in clock.steps(steps, start):
@@ -103,8 +105,7 @@ def run_agent(
             # the neighbours' step-m messages are on their way: the bookkeeping is done now
             count(inbox)
             inbox = {}
-            if beat is not None:
-                beat(done)
+            beat(done)
             if len(batch) == telemetry_every:  # steps first … m − 1, counters up to m − 1
                 send()
                 batch.start(m)

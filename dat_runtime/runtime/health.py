@@ -32,7 +32,7 @@ from typing import Any
 
 from dat_runtime.errors import ConfigError
 
-__all__ = ["GRACE_S", "Heartbeat", "Health", "check"]
+__all__ = ["GRACE_S", "Heartbeat", "Health", "NullHeartbeat", "check", "open_heartbeat"]
 
 GRACE_S = 5.0
 """Slack for a loaded machine (scheduling, a garbage collection, a slow disk)."""
@@ -97,6 +97,33 @@ class Heartbeat:
     def done(self, step: int | None = None) -> None:
         """The process finished its work (it exits next)."""
         self._write("done", step, GRACE_S)
+
+
+class NullHeartbeat:
+    """The heartbeat of a process started without a heartbeat path: it writes nothing."""
+
+    interval_s = 3600.0
+    """A loop that only waits for a signal may sleep this long between (no) writes."""
+
+    def waiting(self, for_s: float, what: str = "waiting") -> None:
+        pass
+
+    def step(self, done: int | None = None) -> None:
+        pass
+
+    def done(self, step: int | None = None) -> None:
+        pass
+
+
+def open_heartbeat(
+    path: str | Path | None, interval_s: float = 1.0, **kwargs: Any
+) -> Heartbeat | NullHeartbeat:
+    """The process's heartbeat: a :class:`Heartbeat` writing to ``path`` (``kwargs``: its
+    ``role``, ``ident``, ``steps``, ``step_bound_s``), or without a path a :class:`NullHeartbeat`.
+    """
+    if path is None:
+        return NullHeartbeat()
+    return Heartbeat(path, interval_s=interval_s, **kwargs)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.runtime.agent import AgentResult, run_agent
 from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
-from dat_runtime.runtime.health import Heartbeat
+from dat_runtime.runtime.health import open_heartbeat
 from dat_runtime.runtime.journal import NAME as JOURNAL_NAME
 from dat_runtime.runtime.journal import RECOVERED, Journal, Record, config_digest
 from dat_runtime.runtime.journal import START as JOURNAL_START
@@ -234,10 +234,6 @@ def _endpoints(config: zenoh.Config, key: str) -> list[str]:
     return [str(v) for v in value]
 
 
-def _heartbeat(path: Path | None, interval_s: float, **kwargs: Any) -> Heartbeat | None:
-    return None if path is None else Heartbeat(path, interval_s=interval_s, **kwargs)
-
-
 def _say(text: str) -> None:
     sys.stderr.write(text + "\n")
     sys.stderr.flush()
@@ -405,7 +401,7 @@ def agent_main(
     external = rt.sensor == "external"
     # the longest a step may take: lockstep, a silent neighbour is given up on after timeout_s
     step_bound = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
-    hb = _heartbeat(
+    hb = open_heartbeat(
         heartbeat,
         heartbeat_s,
         role="agent",
@@ -413,8 +409,7 @@ def agent_main(
         steps=rt.steps,
         step_bound_s=step_bound,
     )
-    if hb is not None:
-        hb.waiting(rt.ready_timeout_s, "the Zenoh session")
+    hb.waiting(rt.ready_timeout_s, "the Zenoh session")
     session = open_session(net, rt.lease_ms, rt.ready_timeout_s, f"agent {agent_id}")
     try:
         transport = ZenohTransport(
@@ -441,21 +436,18 @@ def agent_main(
         if rejoin:
             epoch = None if rt.clock == "lockstep" else rt.start_at
             clock = _clock(rt, epoch)
-            if hb is not None:
-                hb.waiting(rt.ready_timeout_s, "a neighbour's step")
+            hb.waiting(rt.ready_timeout_s, "a neighbour's step")
             start = _rejoin_step(transport, rt, clock, rt.steps)
         else:
-            if hb is not None:
-                hb.waiting(rt.ready_timeout_s, "the neighbours")
+            hb.waiting(rt.ready_timeout_s, "the neighbours")
             transport.wait_ready(rt.ready_timeout_s)
         if expect_monitor:
-            if hb is not None:
-                hb.waiting(rt.ready_timeout_s, "the monitor")
+            hb.waiting(rt.ready_timeout_s, "the monitor")
             transport.wait_telemetry_ready(rt.ready_timeout_s)
         if announce:
             _announce("READY")
         if not rejoin:
-            if wait_go and hb is not None:
+            if wait_go:
                 hb.waiting(rt.ready_timeout_s, "the launcher's GO")
             clock = _clock(rt, _wait_go() if wait_go else None)
         burst = rt.burst and GilbertElliott(**rt.burst)
@@ -476,7 +468,7 @@ def agent_main(
             for m in range(start):  # the simulated world went on while this agent was down
                 sensor.read(m)
                 sensor.advance(m)
-        if hb is not None and isinstance(clock, Realtime):  # it sleeps until the common epoch
+        if isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + step_bound, "the start time")
         result = run_agent(
             AgentCore(params, agent_id, mode, kalman=rt.kalman, command=shim.command),
@@ -507,8 +499,7 @@ def agent_main(
                     f"agent {agent_id}: the monitor holds {held} of {result.steps_done} steps "
                     f"after {rt.monitor_outage_s:g} s (runtime.monitor_outage_s); exiting"
                 )
-        if hb is not None:
-            hb.done(result.steps_done)
+        hb.done(result.steps_done)
     finally:
         transport.close()
         if feed is not None:
@@ -608,9 +599,8 @@ def monitor_main(
             f"from the journal{torn}"
         )
     feed: _DashboardFeed | None = None
-    hb = _heartbeat(heartbeat, heartbeat_s, role="monitor", steps=steps)
-    if hb is not None:
-        hb.waiting(rt.ready_timeout_s, "the Zenoh session")
+    hb = open_heartbeat(heartbeat, heartbeat_s, role="monitor", steps=steps)
+    hb.waiting(rt.ready_timeout_s, "the Zenoh session")
     stopped = False
     try:
         session = open_session(net, rt.lease_ms, rt.ready_timeout_s, who="monitor")
@@ -719,8 +709,7 @@ def monitor_main(
                         break
                     acks.send(now)
                     refill.check(now)
-                    if hb is not None:
-                        hb.step(asm.complete_upto() + 1)
+                    hb.step(asm.complete_upto() + 1)
                     if now - last_report > 0.25:
                         if progress is not None:
                             progress(asm.live())
@@ -759,8 +748,7 @@ def monitor_main(
         journal.close()
     if progress is not None:
         progress(asm.live())
-    if hb is not None:
-        hb.waiting(60.0, "the results to be written")
+    hb.waiting(60.0, "the results to be written")
     asm.write(
         out,
         config=config,
@@ -791,8 +779,7 @@ def monitor_main(
             _say(f"monitor: {err}")
         finally:
             feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
-    if hb is not None:
-        hb.done(asm.complete_upto() + 1)
+    hb.done(asm.complete_upto() + 1)
     return asm, asm.done()
 
 
@@ -1008,9 +995,8 @@ def router_main(
 
     Empty ``net.listen``: the config file's listen endpoints, or ``tcp/127.0.0.1:7447``.
     """
-    hb = _heartbeat(heartbeat, heartbeat_s, role="router")
-    if hb is not None:
-        hb.waiting(10.0, "the Zenoh session")
+    hb = open_heartbeat(heartbeat, heartbeat_s, role="router")
+    hb.waiting(10.0, "the Zenoh session")
     config = make_config(
         mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
     )
@@ -1030,11 +1016,8 @@ def router_main(
                 _announce("READY")
             _say(f"router listening on {listening}")
             while True:
-                if hb is None:
-                    time.sleep(3600)
-                else:
-                    hb.step()
-                    time.sleep(hb.interval_s)
+                hb.step()
+                time.sleep(hb.interval_s)
         except Stopped:
             pass
     finally:
