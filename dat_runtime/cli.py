@@ -232,7 +232,7 @@ def simulate(
     )
     _print_summary(final, params, sim_mode.value, m_trials, t_steps, elapsed, out)
     if target.kind != "off":
-        from dat_runtime.runtime.process import on_signals
+        from dat_runtime.runtime.signals import on_signals
 
         on_signals()  # SIGTERM too must stop a served viewer
         sink = _open_sink(params, th, final, target)
@@ -261,7 +261,7 @@ def _open_sink(params: Any, th: Any, final: Any, target: Any) -> Any:
 
 def _keep_serving(sink: Any) -> None:
     """With ``--rerun serve`` the viewer runs until Ctrl-C (or SIGTERM), then stops."""
-    from dat_runtime.runtime.process import Stopped
+    from dat_runtime.runtime.signals import Stopped
 
     viewer = getattr(sink, "_viewer", None)
     if viewer is None:
@@ -332,7 +332,7 @@ def _settings(ctx: typer.Context, cls: type) -> Any:
 
 
 def _network(s: Any, mode: str | None):
-    from dat_runtime.runtime.process import Network
+    from dat_runtime.runtime.session import Network
 
     return Network(
         mode=mode,
@@ -405,7 +405,8 @@ def agent(
     Every option can also be set as DAT_<OPTION> (DAT_ID, DAT_CONNECT, ...; see the README).
     """
     from dat_runtime.runtime.agent_exec import exec_agent
-    from dat_runtime.runtime.process import AgentPlan, AgentSpec, Stopped, on_signals
+    from dat_runtime.runtime.agent_process import AgentPlan, AgentSpec
+    from dat_runtime.runtime.signals import Stopped, on_signals
 
     on_signals(die_with_parent=announce)
     try:
@@ -464,7 +465,8 @@ def monitor(
     """
     from dat_runtime import results
     from dat_runtime.dashboard.sink import parse_target
-    from dat_runtime.runtime.process import monitor_main, on_signals
+    from dat_runtime.runtime.monitor_service import Monitor
+    from dat_runtime.runtime.signals import on_signals
 
     on_signals(die_with_parent=announce)
     s = _settings(ctx, settings.MonitorSettings)
@@ -480,7 +482,7 @@ def monitor(
             f"--out {out}: holds a monitor's journal; pass --resume to continue that run or "
             "--overwrite to start afresh"
         )
-    asm, complete = monitor_main(
+    asm, complete = Monitor(
         cfg,
         params,
         _network(s, s.zenoh_mode),
@@ -493,7 +495,7 @@ def monitor(
         resume=s.resume,
         heartbeat=s.heartbeat,
         heartbeat_s=s.heartbeat_s,
-    )
+    ).run()
     if not complete:
         err_console.print(
             f"monitor: incomplete run, {asm.missing()} (step, agent) records missing "
@@ -519,7 +521,8 @@ def router(
     It listens on --listen, else the Zenoh config file's endpoints, else tcp/127.0.0.1:7447.
     Every option can also be set as DAT_<OPTION> (DAT_LISTEN, ...; see the README).
     """
-    from dat_runtime.runtime.process import on_signals, router_main
+    from dat_runtime.runtime.router import router_main
+    from dat_runtime.runtime.signals import on_signals
 
     on_signals(die_with_parent=announce)
     s = _settings(ctx, settings.RouterSettings)
@@ -599,7 +602,7 @@ def run(
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
     from dat_runtime import results
     from dat_runtime.runtime.launcher import check_policy, launch
-    from dat_runtime.runtime.process import Stopped, on_signals
+    from dat_runtime.runtime.signals import Stopped, on_signals
 
     on_signals()
     cfg = _load(

@@ -15,7 +15,8 @@ import pytest
 
 from dat_runtime import config
 from dat_runtime.runtime import agent_exec
-from dat_runtime.runtime.process import AgentPlan, AgentSpec, Network
+from dat_runtime.runtime.agent_process import AgentPlan, AgentSpec
+from dat_runtime.runtime.session import Network
 
 
 def _plan() -> AgentPlan:

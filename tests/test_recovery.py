@@ -18,7 +18,7 @@ import pytest
 from dat_runtime import config
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime import journal as jr
-from dat_runtime.runtime import process, telemetry
+from dat_runtime.runtime import monitor_wire, telemetry
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.sim import simulate
 from dat_runtime.transport import LinkCounters, codec, keys
@@ -142,8 +142,10 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
             assert asm.add(0, s, batch(0, s)) == k
         assert asm.add(1, 90, batch(1, 90)) == k  # agent 1: steps 90-99 only, and no cache
         inbox: queue.SimpleQueue = queue.SimpleQueue()
-        refill = process._Refill(session, asm, run, inbox.put, after_s=0.1, every_s=0.2, tries=3)
-        tally, rid = process._Tally(), codec.run_id(run)
+        refill = monitor_wire.Refill(
+            session, asm, run, inbox.put, after_s=0.1, every_s=0.2, tries=3
+        )
+        tally, rid = monitor_wire.Tally(), codec.run_id(run)
         end = time.monotonic() + 30
         while asm.held()[0][0] != 0 or refill.queries < 4:  # agent 0 once, agent 1 three times
             assert time.monotonic() < end, (asm.held(), refill.queries)
@@ -152,7 +154,7 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
                 sample = inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
-            process._take_telemetry(asm, sample, rid, run, steps, time.time(), tally)
+            monitor_wire.take_telemetry(asm, sample, rid, run, steps, time.time(), tally)
         time.sleep(0.5)
         refill.check(time.monotonic())
         assert refill.queries == 4  # nothing more: agent 0 has no hole, agent 1 had its tries

@@ -341,7 +341,7 @@ def test_the_policy_for_one_run_and_a_run_without_the_files(tmp_path: Path) -> N
 def test_agent_and_monitor_take_the_zenoh_mode_of_their_config_file(tmp_path: Path) -> None:
     import json
 
-    from dat_runtime.runtime.process import Network
+    from dat_runtime.runtime.session import Network
 
     def mode(config_file: Path | None, flag: str | None) -> str:
         net = Network(mode=flag, config_file=str(config_file) if config_file else None)

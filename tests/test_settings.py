@@ -13,7 +13,7 @@ import pytest
 
 from dat_runtime import settings
 from dat_runtime.errors import ConfigError
-from dat_runtime.runtime.process import Network
+from dat_runtime.runtime.session import Network
 from dat_runtime.settings import AgentSettings, MonitorSettings, RouterSettings
 
 

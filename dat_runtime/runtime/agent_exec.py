@@ -4,12 +4,14 @@
 configuration with pydantic, then replaces itself (``execve``: same PID, same open pipes, same
 command line ``python -m dat_runtime agent …``, so ``ps`` and ``pgrep`` see no change) with a
 fresh interpreter whose ``python -m dat_runtime`` finds :data:`PLAN_ENV` in its environment: it
-reads the validated :class:`~dat_runtime.runtime.process.AgentPlan` from there (an anonymous
+reads the validated :class:`~dat_runtime.runtime.agent_process.AgentPlan` from there (an anonymous
 in-memory file the first stage wrote, ``fd:N``; a temporary file, ``file:PATH``, where there is no
-``memfd_create``) and runs the agent.  This process never loads the
-command-line framework, the configuration models or pydantic: together they cost an agent about
-a fifth of its memory and do nothing after the start.  Nothing is forked (NOTES.md: never fork
-after Zenoh is loaded; here Zenoh is not even loaded yet when the first stage execs).
+``memfd_create``) and runs the agent (:func:`~dat_runtime.runtime.agent_process.agent_main`).
+This process never loads the command-line framework, the configuration models or pydantic, nor
+the monitor, its journal, the results or the dashboard: together they cost an agent about a fifth
+of its memory and do nothing after the start.  Nothing is forked (never fork after Zenoh is
+loaded: docs/runtime.md, "Platform facts"; here Zenoh is not even loaded yet when the first stage
+execs).
 
 Exit codes are those of ``dat-runtime``: 0 done, 2 an error (one line on stderr), 143 SIGTERM or
 SIGINT.
@@ -24,7 +26,8 @@ import sys
 import tempfile
 
 from dat_runtime.errors import DatError
-from dat_runtime.runtime.process import AgentPlan, Stopped, on_signals
+from dat_runtime.runtime.agent_process import AgentPlan, agent_main
+from dat_runtime.runtime.signals import Stopped, on_signals
 
 __all__ = ["PLAN_ENV", "exec_agent", "read_plan", "second_stage", "write_plan"]
 
@@ -101,7 +104,7 @@ def _run(plan: AgentPlan) -> int:
     try:
         on_signals(die_with_parent=plan.announce)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)
-        res = plan.run()
+        res = agent_main(plan)
     except Stopped:
         return 143
     except DatError as err:

@@ -8,8 +8,10 @@ sequence:
 1. the monitor starts and prints ``READY`` once it subscribes to the telemetry;
 2. the agents start; each prints ``READY`` once its neighbours and the monitor are matched;
 3. the launcher writes ``GO <epoch>`` to every agent (the realtime clock's common start);
-4. the agents run their steps, wait for the monitor's receipt of their telemetry and exit; the
-   monitor writes the results directory and exits.
+4. the agents run their steps, wait for the monitor's receipt of their telemetry, print
+   ``RESULT <json>`` and exit; the monitor writes the results directory and exits.
+
+The lines are written and read by :mod:`dat_runtime.runtime.protocol` on both sides.
 
 A monitor that dies during the run (killed, crashed: a non-zero exit) is started again, up to
 ``monitor_restarts`` times, with ``--resume``: it replays its journal and recovers what it missed
@@ -46,6 +48,7 @@ from pathlib import Path
 from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
+from dat_runtime.runtime import protocol
 from dat_runtime.settings import is_settings_variable
 from dat_runtime.testing import free_tcp_ports, loopback
 
@@ -64,18 +67,12 @@ class _Child:
         for line in self.proc.stdout:
             line = line.strip()
             self.lines.append(line)
-            if line == "READY":
+            if protocol.is_ready(line):
                 self.ready.set()
 
     def result(self) -> dict | None:
-        """The agent's closing ``RESULT <json>`` line, if it printed one."""
-        for line in reversed(self.lines):
-            if line.startswith("RESULT "):
-                try:
-                    return json.loads(line[len("RESULT ") :])
-                except ValueError:
-                    return None
-        return None
+        """The agent's closing ``RESULT`` report, if it printed one."""
+        return protocol.last_result(self.lines)
 
 
 @dataclass
@@ -296,8 +293,7 @@ def launch(
         epoch = time.time() + 0.2
         for a in agents.values():
             assert a.proc.stdin is not None
-            a.proc.stdin.write(f"GO {epoch!r}\n")
-            a.proc.stdin.flush()
+            protocol.send_go(a.proc.stdin, epoch)
         # a lockstep run takes at most steps × timeout when every message is late; a realtime one
         # steps × period; beyond that something hangs
         rt = cfg.runtime

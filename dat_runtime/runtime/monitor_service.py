@@ -1,0 +1,419 @@
+"""``dat-runtime monitor``: the service that collects every agent's telemetry and writes the
+results directory.
+
+:meth:`Monitor.run` goes through five named steps:
+
+1. :meth:`~Monitor.replay`: open the journal in ``out`` (:mod:`.journal`) and, on ``resume``,
+   take in what a crashed predecessor had journaled;
+2. :meth:`~Monitor.subscribe`: the agents' liveliness, their telemetry (a zenoh-ext advanced
+   subscriber, which also recovers what was missed from the agents' caches), the monitor's own
+   token; then ``READY`` for the launcher;
+3. :meth:`~Monitor.loop`: take telemetry until every step of every agent is in, the agents are
+   all gone and quiet, nothing arrived for ``idle_timeout_s``, or a signal; a complete run then
+   repeats its last receipts while the agents wait for them;
+4. :meth:`~Monitor.drain`: after a signal, keep taking for a moment what the agents flush as
+   they stop; then undeclare;
+5. :meth:`~Monitor.write`: ``summary.json`` and ``trace.parquet``, then the last of the dashboard.
+
+Every payload taken in is appended to the journal before the agent is told (the ack on
+``dat/<run>/agent/<i>/ack``, :class:`~.monitor_wire.Acks`) that the monitor holds those steps.
+From the moment the loop ends, signals are ignored: a Ctrl-C or the launcher's SIGTERM must not
+lose the results.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+import zenoh.ext
+
+from dat_runtime import config as cfg_mod
+from dat_runtime.core.params import Params
+from dat_runtime.errors import CodecError, ConfigError
+from dat_runtime.runtime import protocol
+from dat_runtime.runtime.health import open_heartbeat
+from dat_runtime.runtime.journal import NAME as JOURNAL_NAME
+from dat_runtime.runtime.journal import RECOVERED, Journal, Record, config_digest
+from dat_runtime.runtime.journal import START as JOURNAL_START
+from dat_runtime.runtime.monitor import Live, TraceAssembler
+from dat_runtime.runtime.monitor_wire import Acks, Refill, Tally, take_payload, take_telemetry
+from dat_runtime.runtime.protocol import say
+from dat_runtime.runtime.session import Network, open_session
+from dat_runtime.runtime.signals import NotedSignals, Stopped, ignore_signals
+from dat_runtime.transport import codec, keys
+from dat_runtime.transport.zenoh_errors import undeclare
+
+__all__ = ["Monitor"]
+
+TICK_S = 0.05
+"""The monitor's longest sleep while no telemetry comes: it then sends acks, checks liveliness and
+reports progress."""
+
+COALESCE_S = 0.005
+"""Woken by telemetry, the monitor waits this long before it takes what came: the agents of a
+lockstep run send their batches of the same steps within a few ms, and one wake for all of them
+costs less on the cores it shares with the agents than one wake each."""
+
+RESUME_WAIT_S = 5.0
+"""A resumed monitor waits at most this long for the agents still running before it subscribes."""
+
+GONE_QUIET_S = 3.0
+"""Once every agent that was here is gone, the monitor ends after this long without telemetry."""
+
+LINGER_S = 5.0
+"""A complete run's monitor repeats its last receipts this long at most, while agents remain."""
+
+REPORT_EVERY_S = 0.25
+"""Progress and the dashboard are updated at most this often."""
+
+
+class Monitor:
+    """Collects telemetry, journals it, acknowledges it and writes the results (module docstring).
+
+    ``resume``: a monitor restarted after a crash replays the journal it finds in ``out``, then
+    recovers what it missed from the agents' telemetry caches (the history of every agent it is
+    connected to when it subscribes, for which it first waits up to :data:`RESUME_WAIT_S`, and
+    heartbeat-driven recovery of missed samples); a hole in an agent's steps that is still there
+    after a second is asked for again from that agent's cache (:class:`~.monitor_wire.Refill`).
+    Without ``resume`` the journal starts afresh.
+
+    ``progress``: called with the :class:`~.monitor.Live` figures as the run goes.
+    ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
+    streamed to it as they come in.  ``heartbeat``: write the heartbeat file there every
+    ``heartbeat_s`` seconds (its step: the steps complete from every agent).
+    """
+
+    def __init__(
+        self,
+        cfg: cfg_mod.Config,
+        params: Params,
+        net: Network,
+        out: Path,
+        *,
+        announce: bool = False,
+        idle_timeout_s: float = 30.0,
+        all_stages: bool = False,
+        progress: Callable[[Live], None] | None = None,
+        dashboard: Any = None,
+        resume: bool = False,
+        heartbeat: Path | None = None,
+        heartbeat_s: float = 1.0,
+    ) -> None:
+        self.cfg, self.net, self.out = cfg, net, out
+        self.rt = cfg.runtime
+        keys.validate_run(self.rt.run)
+        self.steps = cfg.run.steps
+        self.asm = TraceAssembler(params, self.steps)
+        self.announce, self.idle_timeout_s, self.all_stages = announce, idle_timeout_s, all_stages
+        self.resume, self.progress, self.dashboard = resume, progress, dashboard
+        self.hb = open_heartbeat(heartbeat, heartbeat_s, role="monitor", steps=self.steps)
+        self.run_id = codec.run_id(self.rt.run)
+        self.config = cfg.model_dump(mode="json")
+        self.tally = Tally()
+        self.stopped = False  # by a signal
+        self.seen: set[int] = set()  # agents whose liveliness token was seen
+        self.alive: set[int] = set()  # agents whose token is there now
+        self._feed: _DashboardFeed | None = None
+
+    def run(self) -> tuple[TraceAssembler, bool]:
+        """Collect, then write the results directory; returns the assembler and whether the run
+        was complete."""
+        self.replay()
+        self.hb.waiting(self.rt.ready_timeout_s, "the Zenoh session")
+        try:
+            self.session = open_session(
+                self.net, self.rt.lease_ms, self.rt.ready_timeout_s, who="monitor"
+            )
+        except BaseException:
+            self.journal.close()
+            raise
+        try:
+            self.subscribe()
+            self.loop()
+            self.drain()
+        except BaseException:
+            if self._feed is not None:
+                self._feed.sink.stop_viewer()
+            raise
+        finally:
+            self.session.close()
+            self.journal.close()
+        self.write()
+        return self.asm, self.asm.done()
+
+    # -- 1. replay -------------------------------------------------------------------------------
+
+    def replay(self) -> None:
+        """Open the journal; on ``resume`` take in its records first."""
+        self.started = time.time()  # samples stamped earlier than this come from an agent's cache
+        journal = self.journal = Journal(
+            self.out / JOURNAL_NAME, config_digest(self.config), resume=self.resume
+        )
+        tally = self.tally
+        for rec in journal.records():
+            if rec.agent == JOURNAL_START:
+                tally.starts += 1
+                continue
+            fresh = take_payload(self.asm, rec.payload, rec.agent, self.run_id, self.steps)
+            tally.from_journal += fresh
+            if rec.flags & RECOVERED:
+                tally.recovered += fresh
+        tally.starts += 1
+        journal.append([Record(JOURNAL_START, 0, b"")])
+        if self.resume:
+            cut = journal.cut_bytes
+            torn = f", a torn last record of {cut} bytes cut off" if cut else ""
+            say(
+                f"monitor: resumed (start {tally.starts}): {tally.from_journal} (step, agent) "
+                f"records from the journal{torn}"
+            )
+
+    # -- 2. subscribe ----------------------------------------------------------------------------
+
+    def subscribe(self) -> None:
+        """Declare the subscribers and the monitor's token; tell the launcher it is ready."""
+        session, run = self.session, self.rt.run
+        if self.dashboard is not None:
+            self._feed = _DashboardFeed(self.asm, self.dashboard)
+        self._live = session.liveliness().declare_subscriber(
+            keys.all_alive(run), zenoh.handlers.FifoChannel(1024), history=True
+        )
+        if self.resume:
+            self._wait_for_agents()
+        # queued by the subscriber's callback: the loop sleeps until telemetry arrives (or a
+        # housekeeping tick), it does not poll (a monitor waking every few ms slows the agents it
+        # shares the cores with).  A Queue, not a SimpleQueue: with Python 3.11 a signal whose
+        # handler returns (as NotedSignals' does) during SimpleQueue.get(timeout) near its end
+        # makes it wait for the next put, forever once the agents are gone
+        self._inbox: queue.Queue[zenoh.Sample] = queue.Queue()
+        self._sub = zenoh.ext.declare_advanced_subscriber(
+            session,
+            keys.all_telemetry(run),
+            self._inbox.put,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=False),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+            subscriber_detection=True,
+        )
+        self._token = session.liveliness().declare_token(keys.monitor_alive(run))
+        self.acks = Acks(session, self.journal, self.asm, run, self.run_id)
+        self.refill = Refill(session, self.asm, run, self._inbox.put)
+        if self.announce:
+            protocol.announce_ready()
+
+    def _wait_for_agents(self) -> None:
+        """The subscriber's history query reaches the agents it is connected to when it is
+        declared: first wait (a little) for the agents that are still there.  (Late publisher
+        detection is off: in zenoh 1.10.2 its query for a publisher races the first one, and the
+        older part of that publisher's cache can be lost.)"""
+        n_agents = self.asm.params.n_agents
+        until = time.monotonic() + RESUME_WAIT_S
+        while len(self.alive) < n_agents and time.monotonic() < until:
+            time.sleep(0.01)
+            self._poll_alive()
+        if len(self.alive) < n_agents:
+            # the history query reaches only these: an absent agent that still publishes is
+            # taken from its first live sample on (zenoh-ext starts a new source there), and its
+            # earlier steps come from Refill
+            say(
+                f"monitor: {len(self.alive)} of {n_agents} agents present when subscribing "
+                f"(agents {sorted(self.alive)})"
+            )
+
+    # -- 3. loop ---------------------------------------------------------------------------------
+
+    def loop(self) -> None:
+        """Take telemetry until the run ends (module docstring); a signal ends it at the loop's
+        next turn, since raised where it lands it would lose what :meth:`take` had just taken off
+        the queue (:class:`~.signals.NotedSignals`).  Signals are ignored from then on."""
+        signals = NotedSignals()
+        try:
+            with signals:
+                self._collect(signals)
+                if self.asm.done() and signals.name is None:
+                    self._linger(signals)
+        except Stopped:  # one that came just before the handlers were swapped
+            self.stopped = True
+        self.stopped = self.stopped or signals.name is not None
+        ignore_signals()  # from here on a Ctrl-C or the launcher's SIGTERM must not lose results
+
+    def _collect(self, signals: NotedSignals) -> None:
+        asm = self.asm
+        # the idle clock starts once an agent is there (agents may be started by hand, later);
+        # until then the monitor waits ready_timeout_s as well
+        self._last_data = time.monotonic() + (0.0 if self.seen else self.rt.ready_timeout_s)
+        last_report = 0.0
+        idle = False
+        while not asm.done() and signals.name is None:
+            got = self.take(TICK_S if idle else 0.0)  # idle: sleep until telemetry, or a tick
+            idle = not got
+            first = not self.seen
+            self._poll_alive()
+            now = time.monotonic()
+            if got or (first and self.seen):
+                self._last_data = now
+            elif self._over(now):
+                break
+            self.acks.send(now)
+            self.refill.check(now)
+            self.hb.step(asm.complete_upto() + 1)
+            if now - last_report > REPORT_EVERY_S:
+                self._report()
+                last_report = now
+
+    def _over(self, now: float) -> bool:
+        """Whether an incomplete run is over: every agent that was here is gone and nothing more
+        is arriving, or nothing arrived for ``idle_timeout_s``."""
+        quiet = now - self._last_data
+        gone = self.seen and not self.alive and quiet > GONE_QUIET_S and not self._cut_off()
+        return gone or quiet > self.idle_timeout_s
+
+    def _cut_off(self) -> bool:
+        """A client without its router sees every agent vanish (a router restart): not the end."""
+        return self.net.mode == "client" and not self.session.info.routers_zid()
+
+    def _linger(self, signals: NotedSignals) -> None:
+        """The agents wait for the receipt of their last steps: repeat it until they are gone (or
+        :data:`LINGER_S`)."""
+        self.acks.send(time.monotonic(), force=True)
+        end = time.monotonic() + LINGER_S
+        while self.alive and time.monotonic() < end and signals.name is None:
+            time.sleep(0.01)
+            self._poll_alive()
+            self.acks.send(time.monotonic())
+
+    def take(self, wait: float = 0.0) -> bool:
+        """Move the queued telemetry into the assembler and the journal; with ``wait``, first wait
+        up to that long for some.  Returns whether anything new came."""
+        inbox = self._inbox
+        try:
+            samples = [inbox.get(timeout=wait)] if wait > 0 else []
+        except queue.Empty:
+            return False
+        if samples:
+            time.sleep(COALESCE_S)  # the other agents' batches of these steps are coming
+        samples += [inbox.get_nowait() for _ in range(inbox.qsize())]  # the one consumer
+        batch = []
+        for sample in samples:
+            rec = take_telemetry(
+                self.asm, sample, self.run_id, self.rt.run, self.steps, self.started, self.tally
+            )
+            if rec is not None:
+                batch.append(rec)
+        self.journal.append(batch)
+        return bool(batch)
+
+    def _poll_alive(self) -> None:
+        while (tok := self._live.try_recv()) is not None:
+            try:
+                j = keys.agent_of(str(tok.key_expr), self.rt.run)
+            except (CodecError, ConfigError):
+                continue
+            if tok.kind == zenoh.SampleKind.PUT:
+                self.alive.add(j)
+                self.seen.add(j)
+            else:
+                self.alive.discard(j)
+
+    def _report(self) -> None:
+        if self.progress is not None:
+            self.progress(self.asm.live())
+        if self._feed is not None:
+            self._feed.update(self.asm.complete_upto() + 1)
+
+    # -- 4. drain --------------------------------------------------------------------------------
+
+    def drain(self) -> None:
+        """Take what is still queued, then undeclare.  After a signal, first keep taking for a
+        moment: the agents flush their last telemetry batch as they stop."""
+        if self.stopped:
+            quiet_until = time.monotonic() + 1.0
+            while time.monotonic() < quiet_until and not self.asm.done():
+                if self.take():
+                    quiet_until = max(quiet_until, time.monotonic() + 0.3)
+                else:
+                    time.sleep(0.005)
+        self.take()
+        undeclare(self._token, self._live, self._sub)
+
+    # -- 5. write --------------------------------------------------------------------------------
+
+    def write(self) -> None:
+        """Write the results directory, then (once they are safe) the rest of the dashboard."""
+        asm, tally = self.asm, self.tally
+        if self.progress is not None:
+            self.progress(asm.live())
+        self.hb.waiting(60.0, "the results to be written")
+        asm.write(
+            self.out,
+            config=self.config,
+            source={
+                "source": "run",
+                "mode": "full",
+                "trials": 1,
+                "steps": self.steps,
+                "seed": self.cfg.run.seed,
+                "clock": self.rt.clock,
+                "complete": asm.done(),
+                "interrupted": self.stopped,
+                "recovery": {
+                    "monitor_starts": tally.starts,
+                    "records_from_journal": tally.from_journal,
+                    "records_recovered": tally.recovered,
+                    "cache_queries": self.refill.queries,
+                    "telemetry_cache_batches": cfg_mod.telemetry_cache_batches(self.cfg),
+                },
+            },
+            all_stages=self.all_stages,
+        )
+        feed = self._feed
+        if feed is not None:  # after the results are safe: the dashboard can only fail on its own
+            try:
+                have = asm.have.any(axis=1)
+                feed.update(int(np.flatnonzero(have)[-1]) + 1 if have.any() else 0)
+                feed.sink.close()
+            except ConfigError as err:
+                say(f"monitor: {err}")
+            finally:
+                feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
+        self.hb.done(asm.complete_upto() + 1)
+
+
+class _DashboardFeed:
+    """Streams the monitor's completed steps to a Rerun sink, a batch at a time."""
+
+    def __init__(self, asm: TraceAssembler, target: Any) -> None:
+        from dat_runtime.core import theory
+        from dat_runtime.dashboard.sink import RerunSink
+
+        params = asm.params
+        x_star = theory.lemma4(params)[-1]
+        lemma4_error = float(np.linalg.norm(params.r_star.mean() - x_star))
+        self.sink = RerunSink(
+            params,
+            asm.theory.ratio**params.stages,
+            lemma4_error,
+            target,
+            stage_every=max(1, asm.steps // 100),  # ~100 tensors a run: the live view needs no more
+        )
+        if self.sink.url:
+            say(f"rerun: open {self.sink.url}")
+        self._asm = asm
+        self._done = 0
+
+    def update(self, upto: int) -> None:
+        """Log steps [done, upto)."""
+        a, b = self._done, upto
+        if b <= a:
+            return
+        asm = self._asm
+        self.sink.log_steps(
+            np.arange(a, b), asm.stages[a:b, :, -1], asm.r[a:b], asm.r_hat[a:b], asm.stages[a:b]
+        )
+        self.sink.log_network(b - 1, asm.link_counters, asm.link_delivery())
+        self._done = b

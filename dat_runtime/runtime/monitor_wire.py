@@ -1,0 +1,195 @@
+"""The monitor's side of the wire: telemetry in, and what it sends back to the agents.
+
+- :func:`take_payload`, :func:`take_telemetry`: one telemetry payload (from the journal) or sample
+  (from the network) into the :class:`~dat_runtime.runtime.monitor.TraceAssembler`;
+- :class:`Acks`: the receipts, per agent the steps the journal holds (the agents wait for them
+  before they exit);
+- :class:`Refill`: asking an agent's telemetry cache again for a hole in its steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from dat_runtime.errors import CodecError, ConfigError
+from dat_runtime.runtime.journal import RECOVERED, Journal, Record
+from dat_runtime.runtime.monitor import TraceAssembler
+from dat_runtime.runtime.protocol import say
+from dat_runtime.transport import codec, keys
+
+__all__ = ["ACK_EVERY_S", "Acks", "Refill", "Tally", "take_payload", "take_telemetry"]
+
+ACK_EVERY_S = 0.2
+"""The monitor's receipts go out at most this often (each is an fsync of the journal and a put per
+agent); the agents need them only when they finish, and the last ones are sent at once."""
+
+
+@dataclass
+class Tally:
+    """Where the monitor's records came from (``summary.json``'s ``recovery``)."""
+
+    starts: int = 0  # monitor starts on this journal, this one included
+    from_journal: int = 0  # (step, agent) records replayed from the journal
+    recovered: int = 0  # records published before the monitor that took them in had started
+
+
+def take_payload(asm: TraceAssembler, payload: bytes, agent: int, run_id: int, steps: int) -> int:
+    """Decode one telemetry payload that came on agent ``agent``'s key and add it; returns the
+    number of new (step, agent) records (0 if invalid: counted as rejected)."""
+    try:
+        msg = codec.decode(
+            payload,
+            kind=codec.Kind.TELEMETRY,
+            run=run_id,
+            sender=agent,
+            step=steps // 2,
+            window=steps // 2 + 1,  # the batch's first step is in [0, T)
+            n=asm.params.stages,
+        )
+    except CodecError:
+        asm.rejected += 1
+        return 0
+    return asm.add(msg.agent, msg.step, msg.values)
+
+
+def take_telemetry(
+    asm: TraceAssembler,
+    sample: zenoh.Sample,
+    run_id: int,
+    run: str,
+    steps: int,
+    started: float,
+    tally: Tally,
+) -> Record | None:
+    """Take one telemetry sample; returns its journal record if it brought anything new.  A
+    sample stamped before ``started`` (this monitor's start) comes from an agent's cache."""
+    try:
+        agent = keys.agent_of(str(sample.key_expr), run)
+    except (CodecError, ConfigError):
+        asm.rejected += 1
+        return None
+    payload = sample.payload.to_bytes()
+    fresh = take_payload(asm, payload, agent, run_id, steps)
+    if not fresh:
+        return None
+    stamp = sample.timestamp
+    flags = 0
+    if stamp is not None and stamp.get_time().timestamp() < started:
+        flags = RECOVERED
+        tally.recovered += fresh
+    return Record(agent, flags, payload)
+
+
+class Acks:
+    """The monitor's receipts: per agent, the newest run of its consecutive steps in the journal
+    (begin, end; begin 0 when held from step 0 on, later for a restarted agent whose predecessor
+    left a gap), sent when it changes and every second anyway (a receipt sent just as an agent
+    subscribes can be lost)."""
+
+    def __init__(
+        self, session: zenoh.Session, journal: Journal, asm: TraceAssembler, run: str, run_id: int
+    ) -> None:
+        self._session, self._journal, self._asm = session, journal, asm
+        self._run, self._run_id = run, run_id
+        self._sent = np.zeros((asm.params.n_agents, 2), dtype=np.int64)
+        self._last, self._last_all = 0.0, 0.0
+
+    def send(self, now: float, *, force: bool = False) -> None:
+        if not force and now - self._last < ACK_EVERY_S:
+            return
+        self._last = now
+        begin, held = self._asm.held()
+        every = force or now - self._last_all > 1.0
+        if every:
+            self._last_all = now
+        todo = [
+            i
+            for i in range(len(held))
+            if held[i] > 0 and (every or (begin[i], held[i]) != tuple(self._sent[i]))
+        ]
+        if not todo:
+            return
+        self._journal.sync()  # a receipt only for what is on disk
+        n = self._asm.params.stages
+        for i in todo:
+            self._session.put(
+                keys.ack(self._run, i),
+                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, [begin[i]]),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            self._sent[i] = (begin[i], held[i])
+
+
+class Refill:
+    """Asks an agent's telemetry cache again for steps the monitor still misses below the newest
+    it holds from that agent (a hole, not a missing tail: heartbeats recover a tail).
+
+    zenoh-ext's advanced subscriber asks the caches when it is declared, then recovers only
+    samples after the first one it delivered from each source.  When an agent's live batch
+    arrives just as that history query ends, the subscriber can deliver from the live batch on
+    and drop the history replies it did get (zenoh 1.10.2), so a resumed monitor would miss the
+    agent's steps from the end of its journal to that batch for good.  So a hole that is still
+    there after ``after_s`` is asked for with a plain ``get`` on the agent's cache
+    (:func:`keys.telemetry_cache`); the replies go where the subscriber's samples go
+    (``deliver``).  At most ``tries`` times per agent and hole, ``every_s`` apart: a hole the
+    cache no longer holds (a bounded cache, a restarted agent's gap) stays."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        asm: TraceAssembler,
+        run: str,
+        deliver: Callable[[zenoh.Sample], None],
+        *,
+        after_s: float = 1.0,
+        every_s: float = 2.0,
+        tries: int = 3,
+        timeout_s: float = 10.0,
+    ) -> None:
+        self._session, self._asm, self._run, self._deliver = session, asm, run, deliver
+        self._after, self._every, self._tries, self._timeout = after_s, every_s, tries, timeout_s
+        self._seen: dict[int, tuple[int, float]] = {}  # agent -> (its newest run's begin, since)
+        self._asked: dict[tuple[int, int], tuple[int, float]] = {}  # (agent, begin) -> (n, when)
+        self._next = 0.0
+        self.queries = 0  # gets sent
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:  # a Zenoh thread: only queue it
+            self._deliver(reply.ok)
+
+    def check(self, now: float) -> None:
+        if now < self._next:
+            return
+        self._next = now + 0.25
+        begin, _ = self._asm.held()
+        for i, b in enumerate(int(b) for b in begin):
+            if b == 0:  # held from step 0 on, without a hole (or nothing yet)
+                self._seen.pop(i, None)
+                continue
+            seen, since = self._seen.setdefault(i, (b, now))
+            if seen != b:
+                self._seen[i] = (b, now)
+                continue
+            n, when = self._asked.get((i, b), (0, -math.inf))
+            if now - since < self._after or n >= self._tries or now - when < self._every:
+                continue
+            self._asked[(i, b)] = (n + 1, now)
+            self.queries += 1
+            gone = int((~self._asm.have[:b, i]).sum())
+            say(
+                f"monitor: agent {i}: {gone} steps missing before step {b}, which it holds; "
+                f"asking its telemetry cache again ({n + 1} of {self._tries})"
+            )
+            self._session.get(
+                keys.telemetry_cache(self._run, i),
+                self._on_reply,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                accept_replies=zenoh.ReplyKeyExpr.ANY,
+                timeout=self._timeout,
+            )
