@@ -14,6 +14,8 @@ import math
 import time
 from collections.abc import Iterator
 
+from dat_runtime.errors import ConfigError
+
 __all__ = ["Clock", "Lockstep", "Realtime"]
 
 
@@ -40,10 +42,12 @@ class Lockstep(Clock):
 
 class Realtime(Clock):
     def __init__(self, period_s: float, epoch: float, collect_fraction: float = 0.8) -> None:
-        if period_s <= 0:
-            raise ValueError("the realtime period must be > 0")
+        if not period_s > 0 or not math.isfinite(period_s):
+            raise ConfigError(f"runtime.period_ms: must be finite and > 0, got {1000 * period_s:g}")
         if not 0 < collect_fraction <= 1:
-            raise ValueError("collect_fraction must be in (0, 1]")
+            raise ConfigError(
+                f"runtime.collect_fraction: must be in (0, 1], got {collect_fraction:g}"
+            )
         self.period = period_s
         self.epoch = epoch  # time.time() seconds
         self.fraction = collect_fraction

@@ -52,7 +52,7 @@ class Heartbeat:
         step_bound_s: float = 0.0,
     ) -> None:
         if not interval_s > 0 or not math.isfinite(interval_s):
-            raise ValueError(f"heartbeat interval must be a positive number, got {interval_s}")
+            raise ConfigError(f"--heartbeat-s {interval_s}: must be a finite number of seconds > 0")
         self.path = Path(path)
         self.interval_s = float(interval_s)
         self.step_bound_s = float(step_bound_s)
