@@ -1,4 +1,4 @@
-"""The agent loop: one agent's step, whatever carries its messages (DESIGN §2, §4).
+"""The agent loop: one agent's step, whatever carries its messages (docs/design.md §2, §4).
 
 ::
 

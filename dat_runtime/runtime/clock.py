@@ -1,4 +1,4 @@
-"""Step clocks (DESIGN §4).
+"""Step clocks (docs/design.md §4).
 
 - :class:`Lockstep`: step m+1 starts once step m's messages from every live neighbour were delivered
   or given up on; no deadlines.  The same seed gives the same run as the simulator.

@@ -108,8 +108,8 @@ def _spawn(name: str, args: list[str], env: dict[str, str]) -> _Child:
         text=True,
         env=env,
         start_new_session=False,
-        # stay in the launcher's session: with autogroup scheduling (Linux's default) a session of
-        # its own per process costs the lockstep hand-offs ~25% (measured, 16 agents, 2 cores);
+        # stay in the launcher's session: autogroup scheduling (Linux's default) shares the cores
+        # between sessions, and a session of its own per process slows the lockstep hand-offs;
         # a terminal's Ctrl-C then reaches every child too, and each stops cleanly on its own
     )
     child = _Child(name, proc)

@@ -1,4 +1,4 @@
-"""Zenoh transport: one agent's publisher, neighbour subscribers and liveliness (DESIGN §4).
+"""Zenoh transport: one agent's publisher, neighbour subscribers and liveliness (docs/design.md §4).
 
 Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
 
@@ -28,10 +28,10 @@ neighbour's step-m message is in.  A neighbour whose token disappears (process e
 SIGKILL: ~ms; a hung process or a cut link: after the session lease) or that stays silent for
 ``timeout`` seconds is given up on for this step and counted as ``lost``.  After a token disappears
 its sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
-removal can overtake the last messages the neighbour sent before closing (seen in about 1 of 30
-clean shutdowns here).  Messages for later steps are kept for their step; messages for closed
-steps are counted as ``late``; payloads that fail validation (including a step more than
-``window`` away) as ``invalid``.  ``collect(m, deadline=t)`` (realtime) waits at most until
+removal can overtake the last messages the neighbour sent before closing.  Messages for later
+steps are kept for their step; messages for closed steps are counted as ``late``; payloads that
+fail validation (including a step more than ``window`` away) as ``invalid``.
+``collect(m, deadline=t)`` (realtime) waits at most until
 ``time.monotonic() >= t``; whatever is missing then is lost.
 
 A neighbour that vanished (lockstep, ``vanished_wait`` > 0): one whose token disappears before its
@@ -39,9 +39,9 @@ message for the run's last step (``final_step``) was heard is still waited for u
 ``vanished_wait`` seconds after it vanished, once per disappearance, as a supervisor may be
 restarting it.  Meanwhile this agent holds, and so do its neighbours, which wait for it: the whole
 network stays at the step of the failure, and the restarted agent rejoins a run that is still
-together.  Without this, the part of the network beyond the failed agent (with no other path to the
-rest) ran on alone through the rest of the run in moments, a restarted agent found it finished, and
-the two parts tracked the averages of their own references.
+together.  Otherwise the part of the network beyond the failed agent (with no other path to the
+rest) would run on alone through the rest of the run, a restarted agent would find it finished, and
+the two parts would track the averages of their own references.
 
 Falling out of step and back in (lockstep).  Two neighbours wait for each other as above only while
 they are *in step*.  A neighbour falls out of step when its message for a step was lost while its
@@ -88,12 +88,13 @@ does), and publishers BLOCK.  A transport left open without collecting will, aft
 steps plus what the socket buffers hold, stall its neighbours' publishers; close it when the agent
 stops.
 
-Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
-agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
+Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``:
+docs/runtime.md, "Platform facts"); start agents with :mod:`subprocess` or the ``spawn`` start
+method.  Always ``close()`` (or use ``with``).
 
 Peer mode needs a direct link between neighbours: peers do not forward for each other.  Zenoh's
 gossip (on by default) makes those links by itself once every peer knows one common peer
-(checked: 0 ← 1 ← 2 connected in a chain, 0 and 2 exchange; with gossip off they never see each
+(a chain 0 ← 1 ← 2 is enough for 0 and 2 to exchange; with gossip off they never see each
 other).  Otherwise give each agent a ``listen`` endpoint and let it ``connect`` to its
 neighbours', or connect every agent to a router (a Python session in router mode works).
 """
