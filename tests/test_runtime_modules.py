@@ -3,6 +3,8 @@ errors of the clocks and the heartbeat."""
 
 from __future__ import annotations
 
+import io
+import json
 import math
 import subprocess
 import sys
@@ -10,9 +12,90 @@ from pathlib import Path
 
 import pytest
 
-from dat_runtime.errors import ConfigError
+from dat_runtime.errors import ConfigError, TransportError
+from dat_runtime.runtime import protocol
 from dat_runtime.runtime.clock import Realtime
 from dat_runtime.runtime.health import Heartbeat
+
+# -- the launcher protocol: what one side writes, the other reads --------------------------------
+
+
+def test_ready_and_result_lines_are_read_back_by_the_launcher_side(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    report = {"agent": 3, "start": 0, "steps": 500, "links": {"2": {"lost": 1, "gone": 0}}}
+    protocol.say("agent 3: people read this on stderr")
+    protocol.announce_ready()
+    protocol.announce_result(report)
+    out = capsys.readouterr()
+    lines = [line.strip() for line in out.out.splitlines()]
+    assert out.err == "agent 3: people read this on stderr\n"  # stdout carries only the protocol
+    assert [protocol.is_ready(line) for line in lines] == [True, False]
+    assert protocol.last_result(lines) == report
+    assert protocol.last_result(lines[:1]) is None  # no RESULT line yet
+
+
+def test_the_last_result_counts_and_a_garbled_one_is_none() -> None:
+    first, second = {"agent": 0, "steps": 1}, {"agent": 0, "steps": 2}
+    lines = ["READY", "RESULT " + json.dumps(first), "RESULT " + json.dumps(second)]
+    assert protocol.last_result(lines) == second
+    assert protocol.last_result([*lines, "RESULT {not json"]) is None
+    assert protocol.last_result(["RESULT [1, 2]"]) is None
+
+
+@pytest.mark.parametrize("epoch", [1765560000.123456789, 0.1 + 0.2, 1e-9])
+def test_go_carries_the_epoch_exactly(epoch: float) -> None:
+    pipe = io.StringIO()
+    protocol.send_go(pipe, epoch)
+    assert protocol.wait_go(io.StringIO(pipe.getvalue())) == epoch
+
+
+@pytest.mark.parametrize("line", ["", "GO\n", "GO 1 2\n", "go 1\n", "GO soon\n", "READY\n"])
+def test_a_bad_go_line_is_a_transport_error(line: str) -> None:
+    with pytest.raises(TransportError, match="expected 'GO <epoch>' from the launcher"):
+        protocol.wait_go(io.StringIO(line))
+
+
+# -- the lean agent path ---------------------------------------------------------------------------
+
+# what an agent process must never load: the monitor's side, results, the dashboard, and the
+# configuration and command-line code (pydantic, typer, rich)
+_NOT_IN_AN_AGENT = (
+    "dat_runtime.runtime.monitor",
+    "dat_runtime.runtime.monitor_service",
+    "dat_runtime.runtime.monitor_wire",
+    "dat_runtime.runtime.journal",
+    "dat_runtime.runtime.launcher",
+    "dat_runtime.results",
+    "dat_runtime.dashboard",
+    "dat_runtime.config",
+    "dat_runtime.settings",
+    "dat_runtime.cli",
+    "pydantic",
+    "typer",
+    "rich",
+    "pyarrow",
+    "rerun",
+)
+
+
+def test_the_agent_path_loads_nothing_of_the_monitor_results_dashboard_or_config() -> None:
+    """Everything the agent's second stage (python -m dat_runtime with a plan) imports, and what
+    agent_main needs, in a fresh interpreter: none of the modules above is loaded."""
+    code = (
+        "import sys, json\n"
+        "import dat_runtime.runtime.agent_exec\n"
+        "from dat_runtime.runtime import agent_process, session, signals, protocol\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    loaded = set(json.loads(res.stdout))
+    assert "dat_runtime.runtime.agent_process" in loaded and "zenoh" in loaded
+    assert sorted(m for m in loaded if m.split(".")[0] in {"pydantic", "typer", "rich"}) == []
+    assert [m for m in _NOT_IN_AN_AGENT if m in loaded] == []
+
 
 # -- input errors are ConfigError, and the CLI prints them as one line, exit 2 --------------------
 
