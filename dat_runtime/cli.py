@@ -464,6 +464,7 @@ def monitor(
     Every option can also be set as DAT_<OPTION> (DAT_OUT, DAT_RERUN, ...; see the README).
     """
     from dat_runtime import results
+    from dat_runtime.dashboard.monitor_feed import MonitorFeed
     from dat_runtime.dashboard.sink import parse_target
     from dat_runtime.runtime.monitor_service import Monitor
     from dat_runtime.runtime.signals import on_signals
@@ -491,7 +492,7 @@ def monitor(
         idle_timeout_s=s.idle_timeout,
         all_stages=s.all_stages,
         progress=_LiveLine(cfg.run.steps),
-        dashboard=None if target.kind == "off" else target,
+        dashboard=None if target.kind == "off" else MonitorFeed(target),
         resume=s.resume,
         heartbeat=s.heartbeat,
         heartbeat_s=s.heartbeat_s,

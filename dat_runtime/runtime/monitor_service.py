@@ -27,7 +27,7 @@ import queue
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Protocol
 
 import numpy as np
 import zenoh
@@ -49,7 +49,7 @@ from dat_runtime.runtime.signals import NotedSignals, Stopped, ignore_signals
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.zenoh_errors import undeclare
 
-__all__ = ["Monitor"]
+__all__ = ["LiveView", "Monitor"]
 
 TICK_S = 0.05
 """The monitor's longest sleep while no telemetry comes: it then sends acks, checks liveliness and
@@ -73,6 +73,24 @@ REPORT_EVERY_S = 0.25
 """Progress and the dashboard are updated at most this often."""
 
 
+class LiveView(Protocol):
+    """Something that shows the run as it comes in: the Rerun dashboard
+    (:class:`dat_runtime.dashboard.monitor_feed.MonitorFeed`), which the runtime does not import.
+    """
+
+    def start(self, asm: TraceAssembler) -> None:
+        """The monitor is about to subscribe; ``asm`` will hold the run."""
+
+    def update(self, upto: int) -> None:
+        """Steps before ``upto`` are complete from every agent (or, at the end, all there are)."""
+
+    def close(self) -> None:
+        """The results are written; finish (may raise ConfigError, which is reported)."""
+
+    def stop(self) -> None:
+        """The monitor exits: stop anything the view serves."""
+
+
 class Monitor:
     """Collects telemetry, journals it, acknowledges it and writes the results (module docstring).
 
@@ -84,9 +102,9 @@ class Monitor:
     Without ``resume`` the journal starts afresh.
 
     ``progress``: called with the :class:`~.monitor.Live` figures as the run goes.
-    ``dashboard``: a :class:`dat_runtime.dashboard.sink.RerunSink` target; completed steps are
-    streamed to it as they come in.  ``heartbeat``: write the heartbeat file there every
-    ``heartbeat_s`` seconds (its step: the steps complete from every agent).
+    ``dashboard``: a :class:`LiveView`; completed steps are shown in it as they come in.
+    ``heartbeat``: write the heartbeat file there every ``heartbeat_s`` seconds (its step: the
+    steps complete from every agent).
     """
 
     def __init__(
@@ -100,7 +118,7 @@ class Monitor:
         idle_timeout_s: float = 30.0,
         all_stages: bool = False,
         progress: Callable[[Live], None] | None = None,
-        dashboard: Any = None,
+        dashboard: LiveView | None = None,
         resume: bool = False,
         heartbeat: Path | None = None,
         heartbeat_s: float = 1.0,
@@ -119,7 +137,7 @@ class Monitor:
         self.stopped = False  # by a signal
         self.seen: set[int] = set()  # agents whose liveliness token was seen
         self.alive: set[int] = set()  # agents whose token is there now
-        self._feed: _DashboardFeed | None = None
+        self._view: LiveView | None = None  # the dashboard, once started
 
     def run(self) -> tuple[TraceAssembler, bool]:
         """Collect, then write the results directory; returns the assembler and whether the run
@@ -138,8 +156,8 @@ class Monitor:
             self.loop()
             self.drain()
         except BaseException:
-            if self._feed is not None:
-                self._feed.sink.stop_viewer()
+            if self._view is not None:
+                self._view.stop()
             raise
         finally:
             self.session.close()
@@ -180,7 +198,8 @@ class Monitor:
         """Declare the subscribers and the monitor's token; tell the launcher it is ready."""
         session, run = self.session, self.rt.run
         if self.dashboard is not None:
-            self._feed = _DashboardFeed(self.asm, self.dashboard)
+            self.dashboard.start(self.asm)
+            self._view = self.dashboard
         self._live = session.liveliness().declare_subscriber(
             keys.all_alive(run), zenoh.handlers.FifoChannel(1024), history=True
         )
@@ -323,8 +342,8 @@ class Monitor:
     def _report(self) -> None:
         if self.progress is not None:
             self.progress(self.asm.live())
-        if self._feed is not None:
-            self._feed.update(self.asm.complete_upto() + 1)
+        if self._view is not None:
+            self._view.update(self.asm.complete_upto() + 1)
 
     # -- 4. drain --------------------------------------------------------------------------------
 
@@ -371,49 +390,14 @@ class Monitor:
             },
             all_stages=self.all_stages,
         )
-        feed = self._feed
-        if feed is not None:  # after the results are safe: the dashboard can only fail on its own
+        view = self._view
+        if view is not None:  # after the results are safe: the dashboard can only fail on its own
             try:
                 have = asm.have.any(axis=1)
-                feed.update(int(np.flatnonzero(have)[-1]) + 1 if have.any() else 0)
-                feed.sink.close()
+                view.update(int(np.flatnonzero(have)[-1]) + 1 if have.any() else 0)
+                view.close()
             except ConfigError as err:
                 say(f"monitor: {err}")
             finally:
-                feed.sink.stop_viewer()  # a served viewer lives as long as the monitor
+                view.stop()  # a served viewer lives as long as the monitor
         self.hb.done(asm.complete_upto() + 1)
-
-
-class _DashboardFeed:
-    """Streams the monitor's completed steps to a Rerun sink, a batch at a time."""
-
-    def __init__(self, asm: TraceAssembler, target: Any) -> None:
-        from dat_runtime.core import theory
-        from dat_runtime.dashboard.sink import RerunSink
-
-        params = asm.params
-        x_star = theory.lemma4(params)[-1]
-        lemma4_error = float(np.linalg.norm(params.r_star.mean() - x_star))
-        self.sink = RerunSink(
-            params,
-            asm.theory.ratio**params.stages,
-            lemma4_error,
-            target,
-            stage_every=max(1, asm.steps // 100),  # ~100 tensors a run: the live view needs no more
-        )
-        if self.sink.url:
-            say(f"rerun: open {self.sink.url}")
-        self._asm = asm
-        self._done = 0
-
-    def update(self, upto: int) -> None:
-        """Log steps [done, upto)."""
-        a, b = self._done, upto
-        if b <= a:
-            return
-        asm = self._asm
-        self.sink.log_steps(
-            np.arange(a, b), asm.stages[a:b, :, -1], asm.r[a:b], asm.r_hat[a:b], asm.stages[a:b]
-        )
-        self.sink.log_network(b - 1, asm.link_counters, asm.link_delivery())
-        self._done = b
