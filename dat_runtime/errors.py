@@ -4,6 +4,9 @@ DatError
 ├── ConfigError      bad configuration or command-line input (the CLI exits 2)
 ├── CodecError       a payload that fails validation (counted and discarded by transports)
 └── TransportError   a transport that cannot be opened or used
+
+Errors of the libraries below are mapped into this tree where they are called: Zenoh's in one place,
+:mod:`dat_runtime.transport.zenoh_errors`.
 """
 
 from __future__ import annotations
