@@ -30,24 +30,22 @@ from rich.table import Table
 from typer.core import TyperCommand
 
 from dat_runtime import __version__, config, settings, sweeps
+from dat_runtime.app import agent as agent_app
 from dat_runtime.app import monitor as monitor_app
 from dat_runtime.app import run as run_app
 from dat_runtime.app import theory as theory_app
 from dat_runtime.app.report import Summary
+from dat_runtime.dashboard.monitor_feed import MonitorFeed
 from dat_runtime.dashboard.plots import plot as make_plots
 from dat_runtime.dashboard.sink import parse_target
 from dat_runtime.errors import ConfigError, DatError
 from dat_runtime.runtime.agent_exec import exec_agent
+from dat_runtime.runtime.agent_process import AgentPlan
 from dat_runtime.runtime.health import check
-from dat_runtime.runtime.process import (
-    AgentPlan,
-    AgentSpec,
-    Network,
-    Stopped,
-    monitor_main,
-    on_signals,
-    router_main,
-)
+from dat_runtime.runtime.monitor_service import Monitor
+from dat_runtime.runtime.router import router_main
+from dat_runtime.runtime.session import Network
+from dat_runtime.runtime.signals import Stopped, on_signals
 from dat_runtime.sweep_plot import is_sweep, plot_sweep
 
 app = typer.Typer(
@@ -438,7 +436,7 @@ def agent(
         cfg = _load(s.config, list(s.sets), {})
         params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
         plan = AgentPlan(
-            AgentSpec.of(cfg),
+            agent_app.agent_spec(cfg),
             params,
             agent_id,
             _network(s, s.zenoh_mode),
@@ -492,7 +490,7 @@ def monitor(
     params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
     target = parse_target(s.rerun)
     out = monitor_app.prepare_out(s.out, overwrite=s.overwrite, resume=s.resume)
-    asm, complete = monitor_main(
+    asm, complete = Monitor(
         cfg,
         params,
         _network(s, s.zenoh_mode),
@@ -501,11 +499,11 @@ def monitor(
         idle_timeout_s=s.idle_timeout,
         all_stages=s.all_stages,
         progress=_LiveLine(cfg.run.steps),
-        dashboard=None if target.kind == "off" else target,
+        dashboard=None if target.kind == "off" else MonitorFeed(target),
         resume=s.resume,
         heartbeat=s.heartbeat,
         heartbeat_s=s.heartbeat_s,
-    )
+    ).run()
     if not complete:
         say(
             f"monitor: incomplete run, {asm.missing()} (step, agent) records missing "
@@ -846,6 +844,9 @@ def main() -> None:
         code = app(standalone_mode=False)
     except DatError as err:
         sys.stderr.write(f"error: {err}\n")
+        sys.exit(2)
+    except ModuleNotFoundError as err:  # a package of an extra this install does not have
+        sys.stderr.write(f"error: {err.msg}\n")
         sys.exit(2)
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")

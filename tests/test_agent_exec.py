@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from dat_runtime import config
+from dat_runtime.app.agent import agent_spec
 from dat_runtime.runtime import agent_exec
-from dat_runtime.runtime.process import AgentPlan, AgentSpec, Network
+from dat_runtime.runtime.agent_process import AgentPlan
+from dat_runtime.runtime.session import Network
 
 
 def _plan() -> AgentPlan:
@@ -24,7 +26,7 @@ def _plan() -> AgentPlan:
         ["runtime.burst={p_good_to_bad=0.1, p_bad_to_good=0.5}", "runtime.clock='realtime'"],
     )
     return AgentPlan(
-        AgentSpec.of(cfg),
+        agent_spec(cfg),
         config.resolve(cfg),
         2,
         Network(mode="client", connect=("tcp/127.0.0.1:7447",)),

@@ -27,8 +27,9 @@ from cryptography.x509.oid import NameOID
 
 from dat_runtime import security
 from dat_runtime.sim import simulate
+from dat_runtime.testing import free_tcp_ports
 from dat_runtime.transport import codec, keys
-from dat_runtime.transport.zenoh_transport import free_tcp_ports, make_config
+from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop
 from .test_run import cli, start
@@ -340,7 +341,7 @@ def test_the_policy_for_one_run_and_a_run_without_the_files(tmp_path: Path) -> N
 def test_agent_and_monitor_take_the_zenoh_mode_of_their_config_file(tmp_path: Path) -> None:
     import json
 
-    from dat_runtime.runtime.process import Network
+    from dat_runtime.runtime.session import Network
 
     def mode(config_file: Path | None, flag: str | None) -> str:
         net = Network(mode=flag, config_file=str(config_file) if config_file else None)

@@ -9,7 +9,7 @@ from dat_runtime.app.report import Report, Summary, default_out, read_summary
 from dat_runtime.core.params import Params
 from dat_runtime.dashboard.sink import parse_target
 from dat_runtime.runtime.launcher import check_policy, launch
-from dat_runtime.runtime.process import on_signals
+from dat_runtime.runtime.signals import on_signals
 from dat_runtime.transport.zenoh_transport import make_config
 
 __all__ = ["run"]
@@ -32,7 +32,7 @@ def run(
     """Start N agent processes and the monitor, run ``cfg``, stop them and report the summary
     the monitor wrote into ``out``.
 
-    Raises :class:`dat_runtime.runtime.process.Stopped` on SIGTERM or SIGINT, once every process
+    Raises :class:`dat_runtime.runtime.signals.Stopped` on SIGTERM or SIGINT, once every process
     it started has been shut down.
     """
     on_signals()

@@ -12,7 +12,7 @@ from dat_runtime.app.report import Report, Summary, default_out
 from dat_runtime.core import theory
 from dat_runtime.core.params import Mode, Params
 from dat_runtime.dashboard.sink import RerunSink, Target, parse_target
-from dat_runtime.runtime.process import Stopped, on_signals
+from dat_runtime.runtime.signals import Stopped, on_signals
 from dat_runtime.sim import SimResult
 from dat_runtime.sim import simulate as run_simulator
 

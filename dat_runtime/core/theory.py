@@ -15,7 +15,6 @@ from numpy.typing import NDArray
 
 from dat_runtime.core import graph
 from dat_runtime.core.params import Params
-from dat_runtime.errors import ConfigError
 
 __all__ = ["DENSE_MAX", "Theory", "admissibility_violations", "analyse", "bound", "lemma4"]
 
@@ -27,8 +26,9 @@ def _scipy_sparse_linalg() -> ModuleType:
     try:
         import scipy.sparse.linalg as spla
     except ImportError:
-        raise ConfigError(
-            f"graph: more than {DENSE_MAX} agents need SciPy (pip install 'dat-runtime[sim]')"
+        raise ModuleNotFoundError(
+            f"graph: more than {DENSE_MAX} agents need SciPy (pip install 'dat-runtime[sim]')",
+            name="scipy",
         ) from None
     return spla
 

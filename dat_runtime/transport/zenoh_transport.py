@@ -1,4 +1,4 @@
-"""Zenoh transport: one agent's publisher, neighbour subscribers and liveliness (DESIGN §4).
+"""Zenoh transport: one agent's publisher, neighbour subscribers and liveliness (docs/design.md §4).
 
 Per agent i, on the keys of :mod:`dat_runtime.transport.keys`:
 
@@ -28,10 +28,10 @@ neighbour's step-m message is in.  A neighbour whose token disappears (process e
 SIGKILL: ~ms; a hung process or a cut link: after the session lease) or that stays silent for
 ``timeout`` seconds is given up on for this step and counted as ``lost``.  After a token disappears
 its sender is still waited for during ``gone_grace`` seconds (once per disappearance): the token's
-removal can overtake the last messages the neighbour sent before closing (seen in about 1 of 30
-clean shutdowns here).  Messages for later steps are kept for their step; messages for closed
-steps are counted as ``late``; payloads that fail validation (including a step more than
-``window`` away) as ``invalid``.  ``collect(m, deadline=t)`` (realtime) waits at most until
+removal can overtake the last messages the neighbour sent before closing.  Messages for later
+steps are kept for their step; messages for closed steps are counted as ``late``; payloads that
+fail validation (including a step more than ``window`` away) as ``invalid``.
+``collect(m, deadline=t)`` (realtime) waits at most until
 ``time.monotonic() >= t``; whatever is missing then is lost.
 
 A neighbour that vanished (lockstep, ``vanished_wait`` > 0): one whose token disappears before its
@@ -39,9 +39,9 @@ message for the run's last step (``final_step``) was heard is still waited for u
 ``vanished_wait`` seconds after it vanished, once per disappearance, as a supervisor may be
 restarting it.  Meanwhile this agent holds, and so do its neighbours, which wait for it: the whole
 network stays at the step of the failure, and the restarted agent rejoins a run that is still
-together.  Without this, the part of the network beyond the failed agent (with no other path to the
-rest) ran on alone through the rest of the run in moments, a restarted agent found it finished, and
-the two parts tracked the averages of their own references.
+together.  Otherwise the part of the network beyond the failed agent (with no other path to the
+rest) would run on alone through the rest of the run, a restarted agent would find it finished, and
+the two parts would track the averages of their own references.
 
 Falling out of step and back in (lockstep).  Two neighbours wait for each other as above only while
 they are *in step*.  A neighbour falls out of step when its message for a step was lost while its
@@ -88,12 +88,13 @@ does), and publishers BLOCK.  A transport left open without collecting will, aft
 steps plus what the socket buffers hold, stall its neighbours' publishers; close it when the agent
 stops.
 
-Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``); start
-agents with :mod:`subprocess` or the ``spawn`` start method.  Always ``close()`` (or use ``with``).
+Processes: never ``fork`` after ``import zenoh`` (a forked child hangs in ``zenoh.open``:
+docs/runtime.md, "Platform facts"); start agents with :mod:`subprocess` or the ``spawn`` start
+method.  Always ``close()`` (or use ``with``).
 
 Peer mode needs a direct link between neighbours: peers do not forward for each other.  Zenoh's
 gossip (on by default) makes those links by itself once every peer knows one common peer
-(checked: 0 ← 1 ← 2 connected in a chain, 0 and 2 exchange; with gossip off they never see each
+(a chain 0 ← 1 ← 2 is enough for 0 and 2 to exchange; with gossip off they never see each
 other).  Otherwise give each agent a ``listen`` endpoint and let it ``connect`` to its
 neighbours', or connect every agent to a router (a Python session in router mode works).
 """
@@ -103,7 +104,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -118,12 +118,11 @@ from numpy.typing import NDArray
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.base import Inbox, LinkCounters
+from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
 
 __all__ = [
     "Mode",
     "make_config",
-    "loopback",
-    "free_tcp_ports",
     "ZenohTransport",
 ]
 
@@ -132,30 +131,9 @@ Mode = Literal["peer", "client", "router"]
 _ANSWER_DEPTH = 4  # predictions an agent's answer holds: its last ones
 
 
-def loopback(port: int) -> str:
-    """The loopback TCP endpoint ``tcp/127.0.0.1:<port>``."""
-    return f"tcp/127.0.0.1:{int(port)}"
-
-
-def free_tcp_ports(count: int) -> list[int]:
-    """``count`` distinct TCP ports on 127.0.0.1 that were free a moment ago (tests, benches)."""
-    socks: list[socket.socket] = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
-    try:
+    with zenoh_errors(ConfigError, f"zenoh config {key} = {value!r}"):
         config.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as e:
-        raise ConfigError(f"zenoh config {key} = {value!r}: {e}") from None
 
 
 def make_config(
@@ -195,10 +173,8 @@ def make_config(
     if mode not in ("peer", "client", "router", None):
         raise ConfigError(f"zenoh mode must be peer, client or router, got {mode!r}")
     if config_file is not None:
-        try:
+        with zenoh_errors(ConfigError, f"zenoh config file {config_file}"):
             config = zenoh.Config.from_file(str(config_file))
-        except zenoh.ZError as e:
-            raise ConfigError(f"zenoh config file {config_file}: {e}") from None
     else:
         config = zenoh.Config()
     if mode is None:
@@ -330,47 +306,48 @@ class ZenohTransport:
         fifo = zenoh.handlers.FifoChannel
         block = zenoh.CongestionControl.BLOCK
         try:
-            self._subs = {
-                j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
-                for j in nb
-            }
-            if measurements:
-                self._meas_sub = session.declare_subscriber(
-                    keys.measurement(run, agent), fifo(capacity)
+            with zenoh_errors(TransportError, f"agent {agent}: declaring Zenoh entities failed"):
+                self._subs = {
+                    j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                    for j in nb
+                }
+                if measurements:
+                    self._meas_sub = session.declare_subscriber(
+                        keys.measurement(run, agent), fifo(capacity)
+                    )
+                self._live_sub = session.liveliness().declare_subscriber(
+                    keys.all_alive(run), self._on_liveliness, history=True
                 )
-            self._live_sub = session.liveliness().declare_subscriber(
-                keys.all_alive(run), self._on_liveliness, history=True
-            )
-            self._pub = session.declare_publisher(
-                keys.predicted(run, agent), congestion_control=block
-            )
-            # a ring, not a FIFO: the agent reads acks only at the end, and a full FIFO would
-            # block the session's receiving thread; the newest ack says all
-            self._ack_sub = session.declare_subscriber(
-                keys.ack(run, agent), zenoh.handlers.RingChannel(4)
-            )
-            self._tel_pub = zenoh.ext.declare_advanced_publisher(
-                session,
-                keys.telemetry(run, agent),
-                congestion_control=block,
-                cache=zenoh.ext.CacheConfig(
-                    max_samples=telemetry_cache,
-                    # a reply dropped under load would be a hole in a restarted monitor's trace
-                    replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
-                ),
-                # periodic, not sporadic: after the agent's last batch it still tells a monitor
-                # that came back how far it got, so a missing tail is asked for
-                sample_miss_detection=zenoh.ext.MissDetectionConfig(
-                    heartbeat=heartbeat_s, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            )
-            self._latest_key = keys.latest(run, agent)
-            self._queryable = session.declare_queryable(self._latest_key, self._answer)
-            self._token = session.liveliness().declare_token(keys.alive(run, agent))
-        except zenoh.ZError as e:
+                self._pub = session.declare_publisher(
+                    keys.predicted(run, agent), congestion_control=block
+                )
+                # a ring, not a FIFO: the agent reads acks only at the end, and a full FIFO would
+                # block the session's receiving thread; the newest ack says all
+                self._ack_sub = session.declare_subscriber(
+                    keys.ack(run, agent), zenoh.handlers.RingChannel(4)
+                )
+                self._tel_pub = zenoh.ext.declare_advanced_publisher(
+                    session,
+                    keys.telemetry(run, agent),
+                    congestion_control=block,
+                    cache=zenoh.ext.CacheConfig(
+                        max_samples=telemetry_cache,
+                        # a reply dropped under load would be a hole in a restarted monitor's trace
+                        replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
+                    ),
+                    # periodic, not sporadic: after the agent's last batch it still tells a monitor
+                    # that came back how far it got, so a missing tail is asked for
+                    sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                        heartbeat=heartbeat_s, sporadic_heartbeat=None
+                    ),
+                    publisher_detection=True,
+                )
+                self._latest_key = keys.latest(run, agent)
+                self._queryable = session.declare_queryable(self._latest_key, self._answer)
+                self._token = session.liveliness().declare_token(keys.alive(run, agent))
+        except TransportError:
             self.close()
-            raise TransportError(f"agent {agent}: declaring Zenoh entities failed: {e}") from None
+            raise
 
     @classmethod
     def open(cls, config: zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -379,10 +356,8 @@ class ZenohTransport:
         Keyword arguments are those of the constructor (``run``, ``agent``, ``neighbours``,
         ``n``, ...).
         """
-        try:
+        with zenoh_errors(TransportError, "opening the Zenoh session failed"):
             session = zenoh.open(config)
-        except zenoh.ZError as e:
-            raise TransportError(f"opening the Zenoh session failed: {e}") from None
         try:
             return cls(session, own_session=True, **kwargs)
         except BaseException:
@@ -632,7 +607,7 @@ class ZenohTransport:
     def _tokens_present(self, timeout: float) -> set[int]:
         """The neighbours whose liveliness token a (complete) liveliness query finds."""
         found: set[int] = set()
-        try:
+        with session_gone():  # the session is closing
             replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
             for reply in replies:
                 if reply.ok is None:
@@ -643,8 +618,6 @@ class ZenohTransport:
                     continue
                 if j in self._counters:
                     found.add(j)
-        except zenoh.ZError:
-            pass  # the session is closing
         return found
 
     def start_at(self, step: int) -> None:
@@ -838,23 +811,19 @@ class ZenohTransport:
                 answers.append((j, None, asked))
                 inbox.put(None)
 
-        try:
+        with session_gone():  # the session is closing: nothing to ask any more
             self._session.get(
                 keys.latest(self._run, j),
                 zenoh.handlers.Callback(on_reply, on_done),
                 consolidation=zenoh.ConsolidationMode.NONE,  # every payload, not the newest
                 timeout=max(1.0, 5 * self._ask_every),
             )
-        except zenoh.ZError:
-            pass  # the session is closing: nothing to ask any more
 
     def _answer(self, query: zenoh.Query) -> None:
         """Queryable callback (a Zenoh thread): reply with the newest predictions put, if any."""
-        try:
+        with session_gone():  # the querier or this session went away
             for payload in list(self._latest):
                 query.reply(self._latest_key, payload)
-        except zenoh.ZError:
-            pass  # the querier or this session went away
 
     def _take_answers(self) -> None:
         answers = self._answers
@@ -911,12 +880,8 @@ class ZenohTransport:
             return
         self._closed = True
         names = ("_token", "_queryable", "_pub", "_tel_pub", "_live_sub", "_meas_sub", "_ack_sub")
-        for name in names:
-            obj = getattr(self, name, None)
-            if obj is not None:
-                _undeclare(obj)
-        for sub in getattr(self, "_subs", {}).values():
-            _undeclare(sub)
+        undeclare(*(getattr(self, name, None) for name in names))
+        undeclare(*getattr(self, "_subs", {}).values())
         if self._own_session:
             self._session.close()
 
@@ -925,10 +890,3 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _undeclare(obj: Any) -> None:
-    try:
-        obj.undeclare()
-    except zenoh.ZError:
-        pass  # the session is already closed: nothing left to release
