@@ -44,15 +44,20 @@ def wait_for(pred, timeout: float, what: str, every: float = 0.1) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def stop(proc, grace_s: float = 30.0) -> None:
-    """Stop a process a test started, if it still runs: SIGTERM, then SIGKILL after ``grace_s``."""
+def stop(*procs, grace_s: float = 30.0) -> None:
+    """Stop the processes a test started that still run: SIGTERM to each, then SIGKILL to any
+    still running ``grace_s`` s later."""
     import signal
     import subprocess
+    import time
 
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for proc in procs:
         try:
-            proc.wait(timeout=grace_s)
+            proc.wait(timeout=max(end - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

@@ -11,75 +11,17 @@ import json
 import os
 import signal
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.core import theory
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
-from .conftest import paper
-from .conftest import stop as _stop
-
-
-def _children(pid: int) -> list[int]:
-    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
-    return [int(p) for p in out.split()]
-
-
-def _agent_pid(launcher: int, agent: int) -> int | None:
-    for pid in _children(launcher):
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"agent" in argv and b"--id" in argv and argv[argv.index(b"--id") + 1] == b"%d" % agent:
-            return pid
-    return None
-
-
-class _Lines:
-    """Reads a stream on a thread; ``wait_for(prefix)`` blocks until such a line was seen."""
-
-    def __init__(self, stream) -> None:
-        self.lines: list[str] = []
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._pump, args=(stream,), daemon=True)
-        self._thread.start()
-
-    def until_closed(self, timeout: float) -> str:
-        """Wait for the end of the stream (the process exited); everything it wrote."""
-        self._thread.join(timeout)
-        return self.text()
-
-    def _pump(self, stream) -> None:
-        for line in stream:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
-
-    def wait_for(self, test, timeout: float) -> bool:
-        with self._cond:
-            return self._cond.wait_for(lambda: any(test(x) for x in self.lines), timeout)
-
-    def text(self) -> str:
-        with self._cond:
-            return "\n".join(self.lines)
-
-
-def _cli(*args: str, stdin: int | None = None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", *args],
-        stdin=stdin,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+from .conftest import paper, stop
+from .helpers import Lines, agent_pid, start, trace
 
 
 # hold_s: the launcher is stopped (SIGSTOP) that long right after the kill, so the restart comes
@@ -102,7 +44,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     error comes back under the bound of theor:conv."""
     victim = 2
     out = tmp_path / "crash"
-    run = _cli(
+    run = start(
         "run",
         "--clock",
         clock,
@@ -122,10 +64,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         str(out),
     )
     try:
-        err = _Lines(run.stderr)
+        err = Lines(run.stderr)
         # the monitor prints a progress line at every tenth of the run
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
-        pid = _agent_pid(run.pid, victim)
+        pid = agent_pid(run.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         if hold_s:
@@ -134,12 +76,12 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
                 time.sleep(hold_s)
             finally:
                 os.kill(run.pid, signal.SIGCONT)
-        out_lines = _Lines(run.stdout)
+        out_lines = Lines(run.stdout)
         run.wait(timeout=400)
         stdout = out_lines.until_closed(30)
         err.until_closed(30)
     finally:
-        _stop(run)
+        stop(run)
     assert run.returncode == 0, err.text()
     summary = json.loads((out / "summary.json").read_text())
     faults = summary["faults"]
@@ -155,13 +97,12 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # the monitor's ack covered the restarted agent's own steps (after its predecessor's gap): it
     # did not wait out runtime.monitor_outage_s for a receipt from step 0 on
     assert "(runtime.monitor_outage_s); exiting" not in err.text()
-    start = a["rejoined_at"]
-    assert 0 < start < steps - 300, start  # it really rejoined mid-run, with room to converge
+    rejoin = a["rejoined_at"]
+    assert 0 < rejoin < steps - 300, rejoin  # it really rejoined mid-run, with room to converge
 
-    t = pq.read_table(out / "trace.parquet")
     assert summary["steps_recorded"] == steps
-    x = t.column("x").to_numpy().reshape(steps, 4)
-    r = t.column("r").to_numpy().reshape(steps, 4)
+    t = trace(out, steps)
+    x, r = t["x"], t["r"]
     for i in (0, 1, 3):  # the agents that stayed up miss no step
         assert np.isfinite(x[:, i]).all(), i
     # every step each neighbour's message was received or lost: the counters of both of agent 2's
@@ -172,9 +113,9 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # the restarted agent reports every step from the one it rejoined at; its missing steps are
     # those between its first process's last telemetry and the rejoin (lockstep: often none, the
     # run held at the failure)
-    assert np.isfinite(x[start:, victim]).all()
+    assert np.isfinite(x[rejoin:, victim]).all()
     gap = np.flatnonzero(np.isnan(x[:, victim]))
-    assert gap.size == 0 or gap[-1] < start
+    assert gap.size == 0 or gap[-1] < rejoin
     if clock == "realtime":  # the clock went on while it restarted
         assert gap.size > 0
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
@@ -182,14 +123,14 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     params = paper()
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
     r_bar = r[:, [0, 1, 3]].mean(axis=1)  # the true references: agent 2's is NaN in its gap
-    r_bar[start:] = r[start:].mean(axis=1)
+    r_bar[rejoin:] = r[rejoin:].mean(axis=1)
     error = np.abs(x[:, victim] - r_bar)
     print(
-        f"rejoined at {start}: error then {error[start]:.3f}, last 200 mean "
+        f"rejoined at {rejoin}: error then {error[rejoin]:.3f}, last 200 mean "
         f"{error[-200:].mean():.3f}, bound {bound:.3f}"
     )
     # (the first process's telemetry may overlap the rejoin step by one: that record is kept)
-    assert error[start : start + 5].max() > 5 * bound
+    assert error[rejoin : rejoin + 5].max() > 5 * bound
     assert error[-200:].mean() < bound
 
 
@@ -211,16 +152,16 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, real
     out = tmp_path / name
     procs: list[subprocess.Popen] = []
     try:
-        router = _cli("router", "--listen", ep, "--announce")
+        router = start("router", "--listen", ep, "--announce")
         procs.append(router)
         assert router.stdout.readline().strip() == "READY"
-        monitor = _cli("monitor", *common, "--out", str(out), "--announce")
+        monitor = start("monitor", *common, "--out", str(out), "--announce")
         procs.append(monitor)
         assert monitor.stdout.readline().strip() == "READY"
-        progress = _Lines(monitor.stderr)
+        progress = Lines(monitor.stderr)
         go = ["--wait-go"] if realtime else []
         agents = [
-            _cli(
+            start(
                 "agent",
                 "--id",
                 str(i),
@@ -244,7 +185,7 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, real
         router.kill()
         router.wait()
         t_down = time.monotonic()
-        router = _cli("router", "--listen", ep, "--announce")
+        router = start("router", "--listen", ep, "--announce")
         procs.append(router)
         assert router.stdout.readline().strip() == "READY"
         restart_s = time.monotonic() - t_down
@@ -255,11 +196,10 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, real
             reports.append(json.loads(stdout.strip().splitlines()[-1].removeprefix("RESULT ")))
         assert monitor.wait(timeout=120) == 0, progress.text()
     finally:
-        for p in procs:
-            _stop(p)
+        stop(*procs)
     summary = json.loads((out / "summary.json").read_text())
-    x = pq.read_table(out / "trace.parquet").column("x").to_numpy()
-    return summary, x.reshape(summary["steps_recorded"], 4), reports, restart_s
+    x = trace(out, summary["steps_recorded"])["x"]
+    return summary, x, reports, restart_s
 
 
 def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
@@ -315,18 +255,18 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
     saying which agent died."""
     steps, victim = 3000, 2
     out = tmp_path / "down"
-    run = _cli("run", "--steps", str(steps), "--seed", "3", "--out", str(out))
+    run = start("run", "--steps", str(steps), "--seed", "3", "--out", str(out))
     try:
-        err = _Lines(run.stderr)
+        err = Lines(run.stderr)
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
-        pid = _agent_pid(run.pid, victim)
+        pid = agent_pid(run.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
-        _Lines(run.stdout)  # drained, not needed
+        Lines(run.stdout)  # drained, not needed
         run.wait(timeout=400)
         err.until_closed(30)
     finally:
-        _stop(run)
+        stop(run)
     assert run.returncode == 2 and "agent 2 failed (exit status -9)" in err.text(), err.text()
     summary = json.loads((out / "summary.json").read_text())
     a = summary["faults"]["per_agent"][victim]
@@ -334,7 +274,7 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
     assert summary["faults"]["agent_failures_survived"] == 0
     assert a["neighbours_saw_gone"] == 2 and a["neighbours_saw_back"] == 0
     assert summary["steps_recorded"] == steps
-    x = pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
+    x = trace(out, steps)["x"]
     for i in (0, 1, 3):
         assert np.isfinite(x[:, i]).all(), i
     assert np.isnan(x[-1, victim])

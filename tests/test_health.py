@@ -7,18 +7,17 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from dat_runtime import settings
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.health import GRACE_S, Heartbeat, check
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback
 
-from .conftest import wait_for
+from .conftest import stop, wait_for
+from .helpers import Lines, cli, environment, require, start
 
 # -- the file and the check -----------------------------------------------------------------------
 
@@ -79,29 +78,19 @@ def test_an_unwritable_path_is_refused_up_front(tmp_path: Path) -> None:
         hb.waiting(1.0)
 
 
-def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
-    return subprocess.run(
-        [sys.executable, "-m", "dat_runtime", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**base, **(env or {})},
-    )
-
-
 def test_health_command_exit_codes(tmp_path: Path) -> None:
     f = tmp_path / "hb.json"
-    res = _cli("health", str(f))
+    res = cli("health", str(f), env={})
     assert res.returncode == 1 and res.stderr.startswith("unhealthy: ")
-    Heartbeat(f, role="router").step()
-    res = _cli("health", env={"DAT_HEARTBEAT": str(f)})
+    # a promise far beyond the time the check's process may take to start on a busy machine
+    Heartbeat(f, role="router", interval_s=600.0).step()
+    res = cli("health", env={"DAT_HEARTBEAT": str(f)})
     assert res.returncode == 0 and res.stdout.startswith("healthy: router running")
     data = json.loads(f.read_text())
     f.write_text(json.dumps(data | {"fresh_until": time.time() - 1}))
-    res = _cli("health", str(f))
+    res = cli("health", str(f), env={})
     assert res.returncode == 1 and "router is stuck" in res.stderr
-    res = _cli("health")
+    res = cli("health", env={})
     assert res.returncode == 2 and res.stderr == (
         "error: health: no heartbeat file: give PATH or set DAT_HEARTBEAT\n"
     )
@@ -109,23 +98,20 @@ def test_health_command_exit_codes(tmp_path: Path) -> None:
 
 # -- real processes: the loop advances, a stopped one is caught, PID 1 stops on SIGTERM ----------
 
-needs_pid_namespace = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("unshare") is None,
-    reason="needs root and unshare(1) to run a process as PID 1 of a new PID namespace",
-)
 
-
-PYTHON_M = (sys.executable, "-m", "dat_runtime")
+@pytest.fixture
+def pid_namespace() -> None:
+    """The test runs a process as PID 1 of a new PID namespace: it needs root and unshare(1)."""
+    require(
+        os.geteuid() == 0 and shutil.which("unshare") is not None,
+        "root and unshare(1), to run a process as PID 1 of a new PID namespace",
+    )
 
 
 def _as_pid1(args: list[str], env: dict[str, str]) -> subprocess.Popen[str]:
     """``python -m dat_runtime ARGS`` as PID 1 of a new PID namespace (as in a container)."""
-    return subprocess.Popen(
-        ["unshare", "--pid", "--fork", "--kill-child", "--mount-proc", *PYTHON_M, *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
+    return start(
+        *args, env=env, under=("unshare", "--pid", "--fork", "--kill-child", "--mount-proc")
     )
 
 
@@ -141,90 +127,64 @@ def _pid1_of(unshare: subprocess.Popen[str], timeout: float = 10) -> int:
     raise AssertionError("unshare started no child")
 
 
-def _stop(procs: list[subprocess.Popen[str]]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
-@needs_pid_namespace
+@pytest.mark.usefixtures("pid_namespace")
 def test_pid1_waiting_for_a_missing_router_stops_on_sigterm(tmp_path: Path) -> None:
     """A client agent started before its router waits for it (start order does not matter), is
     healthy while it waits, and as PID 1 still ends at once on SIGTERM."""
     (port,) = free_tcp_ports(1)
     hb = tmp_path / "hb.json"
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
-    env = base | {
-        "DAT_ID": "1",
-        "DAT_ZENOH_MODE": "client",
-        "DAT_CONNECT": loopback(port),  # nothing listens there
-        "DAT_HEARTBEAT": str(hb),
-    }
+    env = environment(
+        {
+            "DAT_ID": "1",
+            "DAT_ZENOH_MODE": "client",
+            "DAT_CONNECT": loopback(port),  # nothing listens there
+            "DAT_HEARTBEAT": str(hb),
+        }
+    )
     agent = _as_pid1(["agent"], env)
+    err = Lines(agent.stderr)
+    waiting = "waiting for a Zenoh router at " + loopback(port)
     try:
         wait_for(hb.exists, 30, "the heartbeat file")
         data = json.loads(hb.read_text())
         assert data["pid"] == 1 and data["phase"] == "waiting"
-        assert _cli("health", str(hb)).returncode == 0
-        time.sleep(1.5)  # well inside the connection attempts
-        pid1 = _pid1_of(agent)
-        t0 = time.monotonic()
-        os.kill(pid1, signal.SIGTERM)
-        code = agent.wait(timeout=10)
-        took = time.monotonic() - t0
+        assert cli("health", str(hb), env={}).returncode == 0
+        assert err.wait_for(lambda line: waiting in line, 30), err.text()  # between attempts
+        os.kill(_pid1_of(agent), signal.SIGTERM)
+        # 143: ended by SIGTERM (a PID 1 without a handler ignores it and would go on waiting
+        # for the router, then fail with its own status); the timeout only bounds a hang
+        code = agent.wait(timeout=30)
     finally:
-        _stop([agent])
-    err = agent.stderr.read()
+        stop(agent)
+    err = err.until_closed(10)
     assert code == 143, err
-    assert took < 5, f"SIGTERM took {took:.1f} s"
-    assert "waiting for a Zenoh router at " + loopback(port) in err
     assert "Traceback" not in err
 
 
-@needs_pid_namespace
+@pytest.mark.usefixtures("pid_namespace")
 def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path) -> None:
     """Router and four client agents configured from the environment, agents started first.
     Agent 0 runs as PID 1: healthy while its loop advances, unhealthy once it is frozen
     (SIGSTOP) past its promise, healthy again when it resumes, and it ends on SIGTERM."""
     (port,) = free_tcp_ports(1)
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
-    common = base | {
-        "DAT_ZENOH_MODE": "client",
-        "DAT_CONNECT": loopback(port),
-        "DAT_HEARTBEAT_S": "0.2",
-        "DAT_SET": "run.steps=1000000\nruntime.timeout_s=1.0\nruntime.lease_ms=1000",
-    }
+    common = environment(
+        {
+            "DAT_ZENOH_MODE": "client",
+            "DAT_CONNECT": loopback(port),
+            "DAT_HEARTBEAT_S": "0.2",
+            "DAT_SET": "run.steps=1000000\nruntime.timeout_s=1.0\nruntime.lease_ms=1000",
+        }
+    )
     hbs = [tmp_path / f"agent{i}.json" for i in range(4)]
     procs: list[subprocess.Popen[str]] = []
     try:
         agent0 = _as_pid1(["agent"], common | {"DAT_ID": "0", "DAT_HEARTBEAT": str(hbs[0])})
         procs.append(agent0)
         for i in (1, 2, 3):
-            procs.append(
-                subprocess.Popen(
-                    [sys.executable, "-m", "dat_runtime", "agent"],
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                    env=common | {"DAT_ID": str(i), "DAT_HEARTBEAT": str(hbs[i])},
-                )
-            )
+            env = common | {"DAT_ID": str(i), "DAT_HEARTBEAT": str(hbs[i])}
+            procs.append(start("agent", stdout=subprocess.DEVNULL, env=env))
         time.sleep(2.0)  # the agents are up before the router
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "dat_runtime", "router"],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
-                env=base | {"DAT_LISTEN": loopback(port)},
-            )
-        )
+        procs.append(start("router", stdout=subprocess.DEVNULL, env={"DAT_LISTEN": loopback(port)}))
 
         def step_of(f: Path) -> int:
             try:
@@ -237,31 +197,31 @@ def test_health_follows_the_agent_loop_and_pid1_stops_on_sigterm(tmp_path: Path)
         assert json.loads(hbs[0].read_text())["pid"] == 1
         first = step_of(hbs[0])
         wait_for(lambda: step_of(hbs[0]) > first, 10, "agent 0's heartbeat to advance")
-        res = _cli("health", str(hbs[0]))
+        res = cli("health", str(hbs[0]))
         assert res.returncode == 0 and res.stdout.startswith("healthy: agent 0 running at step")
 
         pid1 = _pid1_of(agent0)
         os.kill(pid1, signal.SIGSTOP)  # the process exists, its loop does not advance
         try:
             promised = json.loads(hbs[0].read_text())["fresh_until"]
-            assert _cli("health", str(hbs[0])).returncode == 0  # within its promise
+            assert cli("health", str(hbs[0])).returncode == 0  # within its promise
             time.sleep(max(0.0, promised - time.time()) + 0.5)
-            res = _cli("health", str(hbs[0]))
+            res = cli("health", str(hbs[0]))
             assert res.returncode == 1 and "agent 0 is stuck: running at step" in res.stderr
-            assert _cli("health", str(hbs[1])).returncode == 0  # its neighbour goes on
+            assert cli("health", str(hbs[1])).returncode == 0  # its neighbour goes on
         finally:
             os.kill(pid1, signal.SIGCONT)
         stuck_at = step_of(hbs[0])
         wait_for(lambda: step_of(hbs[0]) > stuck_at, 30, "agent 0 to advance again")
-        assert _cli("health", str(hbs[0])).returncode == 0
+        assert cli("health", str(hbs[0])).returncode == 0
 
-        t0 = time.monotonic()
         os.kill(pid1, signal.SIGTERM)
-        code = agent0.wait(timeout=20)
+        # 143: ended by SIGTERM, which a PID 1 without a handler ignores (it would run on to its
+        # millionth step); the timeout only bounds a hang
+        code = agent0.wait(timeout=30)
         assert code == 143, agent0.stderr.read()
-        assert time.monotonic() - t0 < 10
     finally:
-        _stop(procs)
+        stop(*procs)
     assert "Traceback" not in agent0.stderr.read()
 
 
@@ -271,30 +231,25 @@ def test_the_monitor_waits_for_its_router_and_writes_its_heartbeat(tmp_path: Pat
     ``done``."""
     hb = tmp_path / "monitor.json"
     (port,) = free_tcp_ports(1)
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
-    env = base | {
-        "DAT_ZENOH_MODE": "client",
-        "DAT_CONNECT": loopback(port),
-        "DAT_HEARTBEAT": str(hb),
-        "DAT_HEARTBEAT_S": "0.1",
-        "DAT_IDLE_TIMEOUT": "3",
-        "DAT_SET": "runtime.ready_timeout_s=20.0",
-        "DAT_OUT": str(tmp_path / "out"),
-    }
-    mon = subprocess.Popen(
-        [*PYTHON_M, "monitor"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        env=env,
-    )  # fmt: skip
+    env = environment(
+        {
+            "DAT_ZENOH_MODE": "client",
+            "DAT_CONNECT": loopback(port),
+            "DAT_HEARTBEAT": str(hb),
+            "DAT_HEARTBEAT_S": "0.1",
+            "DAT_IDLE_TIMEOUT": "3",
+            "DAT_SET": "runtime.ready_timeout_s=20.0",
+            "DAT_OUT": str(tmp_path / "out"),
+        }
+    )
+    mon = start("monitor", stdout=subprocess.DEVNULL, env=env)
     router = None
     phases: set[str] = set()
     try:
         wait_for(hb.exists, 30, "the monitor's heartbeat")
         time.sleep(2.0)  # the monitor is trying to reach a router that is not there yet
         assert json.loads(hb.read_text())["phase"] == "waiting"
-        router = subprocess.Popen(
-            [*PYTHON_M, "router"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            env=base | {"DAT_LISTEN": loopback(port)},
-        )  # fmt: skip
+        router = start("router", stdout=subprocess.DEVNULL, env={"DAT_LISTEN": loopback(port)})
         end = time.monotonic() + 60
         while mon.poll() is None and time.monotonic() < end:
             try:
@@ -304,7 +259,7 @@ def test_the_monitor_waits_for_its_router_and_writes_its_heartbeat(tmp_path: Pat
             time.sleep(0.05)
         assert mon.wait(timeout=60) == 0, mon.stderr.read()
     finally:
-        _stop([mon] + ([router] if router is not None else []))
+        stop(mon, *([router] if router is not None else []))
     err = mon.stderr.read()
     assert "waiting for a Zenoh router at " + loopback(port) in err
     assert "connected to the Zenoh router" in err

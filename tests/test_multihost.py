@@ -14,21 +14,22 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.sim import simulate
 
 from .conftest import paper, stop
+from .helpers import Lines, require, start, trace
 
-pytestmark = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and iproute2"
-)
+
+@pytest.fixture(autouse=True)
+def _root_and_iproute2() -> None:
+    require(os.geteuid() == 0 and shutil.which("ip") is not None, "root and ip (iproute2)")
+
 
 SUBNET = "10.231.77"  # only inside this test's own namespaces
 HOSTS = {"router": 10, "monitor": 11, "a0": 20, "a1": 21, "a2": 22, "a3": 23}
@@ -78,12 +79,8 @@ def hosts() -> Iterator[dict[str, str]]:
 
 
 def _start(ns: str, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        ["ip", "netns", "exec", ns, sys.executable, "-m", "dat_runtime", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    """``python -m dat_runtime ARGS`` on host (network namespace) ``ns``."""
+    return start(*args, under=("ip", "netns", "exec", ns))
 
 
 def test_paper_example_across_six_hosts_equals_the_simulator(
@@ -118,10 +115,8 @@ def test_paper_example_across_six_hosts_equals_the_simulator(
             assert a.wait(timeout=180) == 0, a.stderr.read()
         assert monitor.wait(timeout=60) == 0, monitor.stderr.read()
     finally:
-        for p in procs:
-            stop(p, grace_s=10)
-    t = pq.read_table(out / "trace.parquet")
-    x = t.column("x").to_numpy().reshape(300, 4)
+        stop(*procs, grace_s=10)
+    x = trace(out, 300)["x"]
     sim = simulate(paper(), trials=1, steps=300, seed=12)
     np.testing.assert_allclose(x, sim.x[:, 0], atol=1e-9, rtol=0)
 
@@ -138,7 +133,6 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
     each other at every step after the partition healed.
     """
     import json
-    import threading
     import time
 
     router_ep = f"tcp/{SUBNET}.{HOSTS['router']}:7447"
@@ -155,7 +149,6 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
         "run.seed=5",
     ]
     procs: list[subprocess.Popen[str]] = []
-    progressing = threading.Event()
     try:
         router = _start(hosts["router"], "router", "--listen", router_ep, "--announce")
         procs.append(router)
@@ -163,19 +156,13 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
         monitor = _start(hosts["monitor"], "monitor", *common, "--out", str(out), "--announce")
         procs.append(monitor)
         assert monitor.stdout.readline().strip() == "READY", monitor.stderr.read()
-
-        def watch() -> None:
-            for line in monitor.stderr:
-                if line.startswith("step "):
-                    progressing.set()
-
-        threading.Thread(target=watch, daemon=True).start()
+        progress = Lines(monitor.stderr)
         agents = [
             _start(hosts[f"a{i}"], "agent", "--id", str(i), *common, "--expect-monitor")
             for i in range(4)
         ]
         procs.extend(agents)
-        assert progressing.wait(120), "the run did not start"
+        assert progress.wait_for(lambda line: line.startswith("step "), 120), progress.text()
         _ip("-n", hosts["a2"], "link", "set", "eth0", "down")
         time.sleep(6.0)  # longer than the 3 s lease: a2 is gone for its neighbours
         _ip("-n", hosts["a2"], "link", "set", "eth0", "up")
@@ -183,14 +170,13 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
             assert a.wait(timeout=240) == 0, a.stderr.read()
         assert monitor.wait(timeout=120) == 0
     finally:
-        for p in procs:
-            stop(p, grace_s=10)
+        stop(*procs, grace_s=10)
     summary = json.loads((out / "summary.json").read_text())
     lost = summary["network"]["per_agent"]["lost"]
     print(f"outage: lost per agent {lost}, steps recorded {summary['steps_recorded']}")
     assert lost[1] > 0 and lost[3] > 0  # a2's neighbours counted its outage as lost messages
     assert lost[0] == 0  # agent 0's only neighbour, agent 1, stayed up
     assert summary["steps_recorded"] == steps
-    x = pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
+    x = trace(out, steps)["x"]
     for i in (0, 1, 3):  # the agents that stayed up are in every step
         assert np.isfinite(x[:, i]).all(), i

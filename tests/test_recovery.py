@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ from dat_runtime.sim import simulate
 from dat_runtime.transport import LinkCounters, codec, keys
 
 from .conftest import paper, stop
-from .test_run import _no_children_left, _trace, cli
+from .helpers import Lines, cli, monitor_pid, no_children_left, start, trace
 
 DIGEST = jr.config_digest({"run": "test"})
 
@@ -171,19 +170,11 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
         agent.close()
 
 
-def _monitor_pid(out: Path) -> int | None:
-    found = subprocess.run(
-        ["pgrep", "-f", f"dat_runtime monitor {out}"], capture_output=True, text=True
-    )
-    pids = found.stdout.split()
-    return int(pids[0]) if pids else None
-
-
 def _check_against_the_simulator(out: Path, steps: int, seed: int) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True
     assert summary["network"]["missing_telemetry"] == 0
-    got = _trace(out)
+    got = trace(out)
     assert len(got["x"]) == steps * 4 and np.isfinite(got["x"]).all()
     sim = simulate(paper(), trials=1, steps=steps, seed=seed)
     np.testing.assert_allclose(got["x"].reshape(steps, 4), sim.x[:, 0], atol=1e-9, rtol=0)
@@ -196,12 +187,7 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     launcher restarts it and the trace still has every step of every agent."""
     steps, seed, out = 3000, 17, tmp_path / "run"
     args = ["run", "--steps", str(steps), "--seed", str(seed), "--out", str(out)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start(*args)
     try:
         journal = out / jr.NAME
         end = time.monotonic() + 120
@@ -209,7 +195,7 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
         while not (journal.exists() and journal.stat().st_size > 20_000):
             assert proc.poll() is None and time.monotonic() < end, proc.communicate()
             time.sleep(0.02)
-        pid = _monitor_pid(out)
+        pid = monitor_pid(out)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=150)
@@ -227,7 +213,7 @@ def test_run_survives_a_monitor_killed_mid_run(tmp_path: Path) -> None:
     assert rec["records_from_journal"] > 0  # what the killed monitor had was kept
     assert rec["records_recovered"] > 0  # and what it missed came from the agents' caches
     assert "recovered from the" in stdout
-    _no_children_left(out)
+    no_children_left(out)
 
 
 def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *sets: str) -> dict:
@@ -242,42 +228,30 @@ def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *s
     common += [arg for kv in sets for arg in ("--set", kv)]
     monitor_args = ["monitor", *common, "--listen", mon_ep, "--out", str(out)]
 
-    def start(*args: str) -> subprocess.Popen[str]:
-        return subprocess.Popen(
-            [sys.executable, "-m", "dat_runtime", *args],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-
     procs: list[subprocess.Popen[str]] = []
     waiting: list[str] = []
     done_steps = threading.Event()
-    agent_err: list[list[str]] = [[] for _ in range(4)]
 
-    def read_stderr(p: subprocess.Popen[str], lines: list[str]) -> None:
-        for line in p.stderr:
-            lines.append(line)
-            if "steps done, the monitor holds" in line:
-                waiting.append(line)
-                if len(waiting) == 4:
-                    done_steps.set()
+    def note(line: str) -> None:
+        if "steps done, the monitor holds" in line:
+            waiting.append(line)
+            if len(waiting) == 4:
+                done_steps.set()
+
+    readers: list[Lines] = []
 
     def agents_said() -> str:
-        return "".join(line for err in agent_err for line in err)
+        return "\n".join(r.text() for r in readers)
 
-    readers = []
     try:
-        mon = start(*monitor_args, "--announce")
+        mon = start(*monitor_args, "--announce", stdin=subprocess.DEVNULL)
         procs.append(mon)
         assert mon.stdout.readline().strip() == "READY", mon.stderr.read()
         for i in range(4):
             args = ["agent", "--id", str(i), *common, "--listen", agent_ep[i], "--connect", mon_ep]
             args += [arg for j in range(i) for arg in ("--connect", agent_ep[j])]
-            procs.append(start(*args, "--expect-monitor"))
-            readers.append(threading.Thread(target=read_stderr, args=(procs[-1], agent_err[i])))
-            readers[-1].start()
+            procs.append(start(*args, "--expect-monitor", stdin=subprocess.DEVNULL))
+            readers.append(Lines(procs[-1].stderr, on_line=note))
         journal = out / jr.NAME
         end = time.monotonic() + 120
         while not (journal.exists() and journal.stat().st_size > 5_000):
@@ -289,18 +263,16 @@ def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *s
         # the agents run to the end with no monitor, then wait for its receipt
         assert done_steps.wait(120), agents_said()
         assert all(p.poll() is None for p in procs[1:]), agents_said()
-        restarted = start(
-            *monitor_args, "--resume", *[arg for ep in agent_ep for arg in ("--connect", ep)]
-        )
+        connect = [arg for ep in agent_ep for arg in ("--connect", ep)]
+        restarted = start(*monitor_args, "--resume", *connect, stdin=subprocess.DEVNULL)
         procs.append(restarted)
         for p in procs[1:5]:
             assert p.wait(timeout=90) == 0, agents_said()
         assert restarted.wait(timeout=60) == 0, restarted.stderr.read()
     finally:
-        for p in procs:
-            stop(p, grace_s=10)
-        for t in readers:
-            t.join(10)
+        stop(*procs, grace_s=10)
+        for r in readers:
+            r.until_closed(10)
     assert held_at_kill < (out / jr.NAME).stat().st_size
     return json.loads((out / "summary.json").read_text())
 
@@ -338,7 +310,7 @@ def test_the_cache_is_bounded_and_what_it_dropped_is_reported(tmp_path: Path) ->
     got = rec["records_from_journal"] + rec["records_recovered"]
     assert net["missing_telemetry"] == steps * 4 - got
     # what did arrive is right: the newest steps equal the simulator's
-    x = _trace(out)["x"].reshape(steps, 4)
+    x = trace(out)["x"].reshape(steps, 4)
     sim = simulate(paper(), trials=1, steps=steps, seed=seed)
     np.testing.assert_allclose(x[-30:], sim.x[-30:, 0], atol=1e-9, rtol=0)
-    _no_children_left(out)
+    no_children_left(out)

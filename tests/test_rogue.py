@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import zenoh
 
 from dat_runtime.errors import CodecError, ConfigError
@@ -22,14 +20,13 @@ from dat_runtime.transport import codec, keys
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, loopback, make_config
 
 from .conftest import paper
-from .test_run import cli
+from .helpers import cli, flood, trace
 
 
 def test_rogue_publisher_changes_nothing(tmp_path: Path) -> None:
     run, steps, n = "rogue", 400, 10
     rid = codec.run_id(run)
     (port,) = free_tcp_ports(1)
-    stop = threading.Event()
     sent = {"garbage": 0, "truncated": 0, "nan": 0, "spoofed": 0, "replayed": 0}
     replay: list[tuple[str, bytes]] = []
     lock = threading.Lock()
@@ -51,50 +48,44 @@ def test_rogue_publisher_changes_nothing(tmp_path: Path) -> None:
         pubs = {i: session.declare_publisher(keys.predicted(run, i)) for i in range(4)}
         rng = np.random.default_rng(3)
 
-        def flood() -> None:
-            while not stop.is_set():
-                for i, pub in pubs.items():
-                    step = int(rng.integers(0, steps))
-                    good = codec.encode_prediction(rid, i, step, rng.normal(size=n))
-                    pub.put(rng.bytes(int(rng.integers(0, 200))))
-                    pub.put(good[: int(rng.integers(1, len(good)))])
-                    nan = np.full(n, np.nan)
-                    pub.put(codec.encode_prediction(rid, i, step, nan))
-                    pub.put(codec.encode_prediction(rid, (i + 1) % 4, step, rng.normal(size=n)))
-                    for name in ("garbage", "truncated", "nan", "spoofed"):
-                        sent[name] += 1
-                with lock:
-                    old = replay[-40:-20]  # messages of a few steps ago
-                for key, payload in old:
-                    session.put(key, payload)
-                    sent["replayed"] += 1
-                time.sleep(0.001)
+        def rogue(_: int) -> None:
+            for i, pub in pubs.items():
+                step = int(rng.integers(0, steps))
+                good = codec.encode_prediction(rid, i, step, rng.normal(size=n))
+                pub.put(rng.bytes(int(rng.integers(0, 200))))
+                pub.put(good[: int(rng.integers(1, len(good)))])
+                nan = np.full(n, np.nan)
+                pub.put(codec.encode_prediction(rid, i, step, nan))
+                pub.put(codec.encode_prediction(rid, (i + 1) % 4, step, rng.normal(size=n)))
+                for name in ("garbage", "truncated", "nan", "spoofed"):
+                    sent[name] += 1
+            with lock:
+                old = replay[-40:-20]  # messages of a few steps ago
+            for key, payload in old:
+                session.put(key, payload)
+                sent["replayed"] += 1
 
-        rogue = threading.Thread(target=flood)
-        rogue.start()
         try:
-            out = tmp_path / "attacked"
-            res = cli(
-                "run",
-                "--steps",
-                str(steps),
-                "--seed",
-                "8",
-                "--set",
-                f"runtime.run='{run}'",
-                "--connect",
-                loopback(port),
-                "--out",
-                str(out),
-            )
+            with flood(rogue, pause_s=0.001):
+                out = tmp_path / "attacked"
+                res = cli(
+                    "run",
+                    "--steps",
+                    str(steps),
+                    "--seed",
+                    "8",
+                    "--set",
+                    f"runtime.run='{run}'",
+                    "--connect",
+                    loopback(port),
+                    "--out",
+                    str(out),
+                )
         finally:
-            stop.set()
-            rogue.join()
             sub.undeclare()
     assert res.returncode == 0, res.stderr
     assert min(sent.values()) > 50, sent
-    t = pq.read_table(out / "trace.parquet")
-    x = t.column("x").to_numpy().reshape(steps, 4)
+    x = trace(out, steps)["x"]
     sim = simulate(paper(), trials=1, steps=steps, seed=8)
     np.testing.assert_allclose(x, sim.x[:, 0], atol=1e-9, rtol=0)
     net = json.loads((out / "summary.json").read_text())["network"]["per_agent"]

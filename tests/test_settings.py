@@ -16,6 +16,8 @@ from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.process import Network
 from dat_runtime.settings import AgentSettings, MonitorSettings, RouterSettings
 
+from .helpers import cli, environment, require
+
 
 @pytest.fixture(autouse=True)
 def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -23,17 +25,6 @@ def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
     for name in list(os.environ):
         if settings.is_settings_variable(name):
             monkeypatch.delenv(name)
-
-
-def cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
-    return subprocess.run(
-        [sys.executable, "-m", "dat_runtime", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**base, **(env or {})},
-    )
 
 
 # -- precedence: command line > environment > Zenoh config file > default -----------------------
@@ -193,13 +184,12 @@ def test_host_names_without_an_ordinal_are_refused(hostname: str) -> None:
         settings.ordinal_of(hostname)
 
 
-@pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("unshare") is None,
-    reason="needs root and unshare(1) for a host name of its own",
-)
 def test_dat_id_hostname_uses_the_pods_ordinal() -> None:
     """In a UTS namespace named like a StatefulSet pod, DAT_ID=hostname takes the ordinal."""
-    base = {k: v for k, v in os.environ.items() if not settings.is_settings_variable(k)}
+    require(
+        os.geteuid() == 0 and shutil.which("unshare") is not None,
+        "root and unshare(1), for a host name of its own",
+    )
 
     def agent_as(hostname: str) -> subprocess.CompletedProcess[str]:
         script = 'hostname "$0" && exec "$1" -m dat_runtime agent'
@@ -208,7 +198,7 @@ def test_dat_id_hostname_uses_the_pods_ordinal() -> None:
             capture_output=True,
             text=True,
             timeout=60,
-            env={**base, "DAT_ID": "hostname"},
+            env=environment({"DAT_ID": "hostname"}),
         )
 
     # the paper example has agents 0..3: the ordinal 7 reached the range check
