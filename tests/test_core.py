@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dat_runtime.core.agent import AgentCore
@@ -94,8 +94,7 @@ def test_average_of_a_stage_is_kept_without_the_alpha_term(seed: int, n: int, ki
     from dat_runtime.core import graph
     from dat_runtime.core.network import run_network
 
-    if kind == "erdos-renyi" and not graph.is_connected(graph.erdos_renyi(n, 0.6, seed), n):
-        return
+    assume(kind != "erdos-renyi" or graph.is_connected(graph.erdos_renyi(n, 0.6, seed), n))
     extra = f", prob=0.6, seed={seed}" if kind == "erdos-renyi" else ""
     params = paper(
         f"graph={{kind='{kind}', agents={n}{extra}}}",

@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dat_runtime.core import graph, theory
@@ -44,11 +44,13 @@ def _enumerated_expected_laplacian(edges: np.ndarray, n: int, p: np.ndarray) -> 
 
 
 @settings(max_examples=30, deadline=None)
-@given(n=st.integers(2, 6), seed=st.integers(0, 10_000), data=st.data())
-def test_expected_laplacian_equals_enumeration_over_realisations(n: int, seed: int, data) -> None:
-    edges = graph.erdos_renyi(n, 0.7, seed)
-    if len(edges) == 0 or len(edges) > 9:
-        return
+@given(n=st.integers(2, 6), data=st.data())
+def test_expected_laplacian_equals_enumeration_over_realisations(n: int, data) -> None:
+    pairs = list(itertools.combinations(range(n), 2))
+    # any number of edges up to 9 (2^9 realisations to enumerate), each count as likely
+    k = data.draw(st.integers(1, min(9, len(pairs))))
+    chosen = data.draw(st.sets(st.sampled_from(pairs), min_size=k, max_size=k))
+    edges = np.array(sorted(chosen), dtype=np.int64)
     p = np.array(data.draw(st.lists(st.floats(0, 0.99), min_size=len(edges), max_size=len(edges))))
     lap = graph.expected_laplacian(edges, n, p).toarray()
     np.testing.assert_allclose(lap, _enumerated_expected_laplacian(edges, n, p), atol=1e-12)
@@ -85,8 +87,7 @@ def test_lemma4_matches_dense_matrix_power() -> None:
 def test_theorem_bound_holds_on_random_graphs(n_agents, seed, stages, p, r) -> None:
     """theor:conv: ‖r̄* 1 − x^{n,*}‖ ≤ (α/β)^n ‖r̃*‖ for any connected graph and admissible gains."""
     edges = graph.geometric(n_agents, 0.6, seed)
-    if not graph.is_connected(edges, n_agents):
-        return
+    assume(graph.is_connected(edges, n_agents))
     d_max = graph.expected_degrees(edges, n_agents, np.full(len(edges), p)).max()
     eps = 0.9 / (2 * d_max)
     params = paper(
