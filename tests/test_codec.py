@@ -98,11 +98,54 @@ def test_random_garbage_is_rejected(garbage: bytes) -> None:
         _decode(garbage)
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.binary(min_size=36, max_size=36))
-def test_garbage_after_a_valid_magic_is_rejected(tail: bytes) -> None:
-    with pytest.raises(CodecError):
-        _decode(b"DATR" + tail + b"\0" * 24)
+# One header field of a valid prediction (run RUN, agent 2, step 7, n = 3; decoded with window 3)
+# set to a wrong value: the strategy of wrong values, and the check that must refuse it.
+_WRONG_FIELD = {
+    "magic": (st.binary(min_size=4, max_size=4).filter(lambda b: b != b"DATR"), "^bad magic"),
+    "version": (st.integers(0, 255).filter(lambda v: v != 1), "^unsupported format version"),
+    "kind": (st.integers(0, 255).filter(lambda k: k != Kind.PREDICTION), "^message kind"),
+    "flags": (st.integers(1, 255), "^reserved fields not zero"),
+    "reserved": (st.integers(1, 2**32 - 1), "^reserved fields not zero"),
+    "count": (st.integers(0, 2**32 - 1).filter(lambda c: c != 3), "header announces"),
+    "run": (st.integers(0, 2**64 - 1).filter(lambda r: r != RUN), "^run id"),
+    "agent": (st.integers(0, 2**32 - 1).filter(lambda a: a != 2), "^sender id"),
+    "n": (st.integers(0, 2**32 - 1).filter(lambda n: n != 3), r"stages, expected 3$"),
+    "step": (
+        st.one_of(st.integers(0, 3), st.integers(11, 2**64 - 1)),
+        r"outside the window \[4, 10\]$",
+    ),
+}
+
+
+@settings(max_examples=300, deadline=None)
+@given(field=st.sampled_from(sorted(_WRONG_FIELD)), data=st.data())
+def test_a_wrong_header_field_is_refused_by_its_own_check(field: str, data) -> None:
+    wrong, check = _WRONG_FIELD[field]
+    value = data.draw(wrong, label=field)
+    with pytest.raises(CodecError, match=check):
+        _decode(_patch(_pred(), **{field: value}))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    at=st.integers(0, 2),
+    bad=st.sampled_from([np.nan, np.inf, -np.inf]),
+    values=st.lists(st.floats(-1e300, 1e300), min_size=3, max_size=3),
+)
+def test_a_non_finite_value_anywhere_is_refused(at: int, bad: float, values: list[float]) -> None:
+    values[at] = bad
+    with pytest.raises(CodecError, match=r"^non-finite value"):
+        _decode(_pred(values=values))
+
+
+@settings(max_examples=100, deadline=None)
+@given(size=st.integers(0, 200).filter(lambda k: k != 64))
+def test_a_payload_of_another_size_is_refused(size: int) -> None:
+    """Cut short or padded (with valid bytes): below 40 bytes the header check, else the count."""
+    payload = (_pred() + _pred())[:size]
+    check = "shorter than the 40-byte header" if size < 40 else "header announces 3 values"
+    with pytest.raises(CodecError, match=check):
+        _decode(payload)
 
 
 @pytest.mark.parametrize("cut", [0, 1, 39, 40, 47, 63])

@@ -164,8 +164,41 @@ def test_uniform_initial_references_are_seeded() -> None:
 
 
 def test_shipped_configs_load() -> None:
-    for path in (ROOT / "configs").glob("*.toml"):
-        assert config.resolve(config.load(path)).n_agents >= 2
+    assert sorted(p.name for p in (ROOT / "configs").glob("*.toml")) == [
+        "geometric_10k.toml",
+        "paper_example.toml",
+    ]
+
+
+def test_the_shipped_paper_example_is_the_papers() -> None:
+    params = config.resolve(config.load(ROOT / "configs" / "paper_example.toml"))
+    assert params.n_agents == 4 and params.edges.tolist() == [[0, 1], [1, 2], [2, 3]]
+    assert (params.tau, params.stages) == (5, 10)
+    np.testing.assert_array_equal(params.drop_prob, [0.5, 0.5, 0.5])
+    # r* = r(0) + Σ_k a ρ^k = r(0) + a / (1 − ρ), with ρ = 0.98 and a = ±0.02, ±0.04
+    np.testing.assert_allclose(params.r_star, [2.0, 1.0, 5.0, 2.0], rtol=1e-12)
+
+
+def test_the_shipped_geometric_10k_has_its_stated_size() -> None:
+    from dat_runtime.core import graph
+
+    params = config.resolve(config.load(ROOT / "configs" / "geometric_10k.toml"))
+    n, radius = 10_000, 0.019
+    assert params.n_agents == n and (params.tau, params.stages) == (5, 10)
+    edges = params.edges
+    assert graph.is_connected(edges, n)
+    assert len({(int(i), int(j)) for i, j in edges}) == len(edges)  # no edge twice
+    np.testing.assert_array_equal(params.drop_prob, np.full(len(edges), 0.5))
+    # mean degree of n uniform points in the unit square linked within r (the border cuts the
+    # disc): (n − 1)(π r² − 8 r³ / 3 + r⁴ / 2) ≈ 11.16, its standard deviation about 0.05
+    expected = (n - 1) * (np.pi * radius**2 - 8 * radius**3 / 3 + radius**4 / 2)
+    assert abs(2 * len(edges) / n - expected) < 0.25, 2 * len(edges) / n
+    # the config's comment: the largest expected degree d̄_max = 0.5 · the largest degree = 13
+    degree = np.bincount(edges.ravel(), minlength=n)
+    assert 0.5 * degree.max() == 13
+    # initial references uniform on [0, 10): their mean 5 ± 0.03 (5 standard errors: 0.15)
+    assert ((params.r_star >= 0) & (params.r_star < 10)).all()
+    assert abs(params.r_star.mean() - 5.0) < 0.15
 
 
 @pytest.mark.parametrize(

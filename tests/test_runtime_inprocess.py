@@ -199,7 +199,9 @@ def test_assembler_keeps_the_newest_held_run_as_a_scan_finds_it(batches) -> None
         k = min(k, steps - step)
         rec = [telemetry.record(np.zeros(1), 1.0, 2.0)] * k
         links = [(0, 0, 0)] * len(params.neighbours(agent))
-        assert asm.add(agent, step, telemetry.pack(rec, LinkCounters(), links)) >= 0
+        held = int(asm.have.sum())
+        added = asm.add(agent, step, telemetry.pack(rec, LinkCounters(), links))
+        assert added == int(asm.have.sum()) - held  # what add counts as new is what it now holds
         begin, end = asm.held()
         assert (begin.tolist(), end.tolist()) == _held_by_scan(asm.have)
 

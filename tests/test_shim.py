@@ -287,11 +287,32 @@ def test_gilbert_elliott_loss_rate_and_burstiness() -> None:
     assert lost[1:][lost[:-1]].mean() > 2 * pi  # a loss makes the next loss likelier: bursts
 
 
+def _replayed_burst_losses(ge: GilbertElliott, seed: int, a: int, b: int, steps: int) -> list[bool]:
+    """The per-link chain of link {a, b} (a < b), replayed step by step from its counter-based
+    uniforms (trial 0, ids (model 0, a, b, 0 | 1)): True where the message is lost."""
+    from dat_runtime.core import rng
+
+    move = rng.stream_key(seed, 0, rng.Channel.BURST_STATE, 0, a, b, 0)
+    loss = rng.stream_key(seed, 0, rng.Channel.BURST_STATE, 0, a, b, 1)
+    bad, lost = False, []
+    for m in range(steps):
+        u = float(rng.uniform(move, m))
+        bad = u >= ge.p_bad_to_good if bad else u < ge.p_good_to_bad
+        lost.append(float(rng.uniform(loss, m)) < (ge.loss_bad if bad else ge.loss_good))
+    return lost
+
+
 def test_gilbert_elliott_per_link_is_seen_by_both_ends() -> None:
+    """Each end of a link loses exactly the steps its replayed chain loses."""
     ge = GilbertElliott(0.1, 0.3, loss_good=0.05, loss_bad=0.9)
-    out, shims = _run(PATH, 300, wrap=lambda t: FaultShim(t, seed=2, burst=ge))
-    assert all((out[m][1][2] is None) == (out[m][2][1] is None) for m in range(300))
-    assert 0 < total(shims[1].counters()).injected_drops < 600
+    steps = 300
+    out, shims = _run(PATH, steps, wrap=lambda t: FaultShim(t, seed=2, burst=ge))
+    for a, b in ((0, 1), (1, 2), (2, 3)):
+        expected = _replayed_burst_losses(ge, 2, a, b, steps)
+        assert [out[m][a][b] is None for m in range(steps)] == expected, (a, b)
+        assert [out[m][b][a] is None for m in range(steps)] == expected, (a, b)
+        assert shims[a].counters()[b].injected_drops == sum(expected)
+        assert shims[b].counters()[a].injected_drops == sum(expected)
 
 
 @pytest.mark.parametrize(

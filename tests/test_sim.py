@@ -188,16 +188,47 @@ def test_no_kf_ablation_converges_in_mean() -> None:
     assert z.max() < 4
 
 
-def test_large_sparse_graph_runs_without_dense_matrices() -> None:
+def _sparse_classes(cls: type) -> list[type]:
+    return [cls] + [c for sub in cls.__subclasses__() for c in _sparse_classes(sub)]
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_large_sparse_graph_runs_without_dense_matrices(
+    monkeypatch: pytest.MonkeyPatch, engine: str
+) -> None:
+    """3,000 agents: no sparse matrix is ever made dense (every densifying method raises), and
+    the peak of what Python and numpy allocate stays under a third of one dense 3000×3000
+    matrix of float64 (72 MB)."""
+    import tracemalloc
+
+    import scipy.sparse as sp
+
+    n = 3000
     params = paper(
-        "graph={kind='geometric', agents=3000, radius=0.04, seed=1}",
+        f"graph={{kind='geometric', agents={n}, radius=0.04, seed=1}}",
         "algorithm.epsilon=0.01",
         "reference.input={kind='zero'}",
         "reference.initial=1.0",
         "algorithm.stages=3",
     )
-    res = simulate(params, trials=2, steps=20, seed=0)
-    assert res.x.shape == (20, 2, 3000) and np.isfinite(res.x).all()
+    simulate(params, trials=2, steps=2, seed=0, engine=engine)  # compiled and imported first
+
+    def dense(*_args, **_kwargs):
+        raise AssertionError("a sparse matrix was made dense")
+
+    for cls in _sparse_classes(sp._base._spbase):
+        for name in ("toarray", "todense", "A"):
+            if name in vars(cls):
+                monkeypatch.setattr(cls, name, dense)
+    tracemalloc.start()
+    try:
+        res = simulate(params, trials=2, steps=20, seed=0, engine=engine)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert res.x.shape == (20, 2, n) and np.isfinite(res.x).all()
+    print(f"{engine}: peak {peak / 1e6:.1f} MB")
+    assert peak < n * n * 8 / 3, f"peak {peak / 1e6:.1f} MB"
 
 
 @pytest.mark.parametrize("mode", [Mode.NAIVE, Mode.NO_PREDICTOR])
