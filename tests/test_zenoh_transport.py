@@ -307,13 +307,29 @@ def test_realtime_deadline_counts_missing_messages_as_lost(agents) -> None:
     assert (c.lost, c.received) == (2, 1)
 
 
+def _collect_without_waiting_out(t: ZenohTransport, step: int) -> dict:
+    """``t.collect(step)`` of a transport whose timeouts are infinite: it returns only if no wait
+    ran out.  On a thread, so that a transport that does wait fails the test instead of hanging
+    it (the bound is no speed figure: the wait it catches never ends)."""
+    got: list[dict] = []
+    thread = threading.Thread(target=lambda: got.append(t.collect(step)), daemon=True)
+    thread.start()
+    thread.join(60)
+    assert got, f"collect({step}) is waiting out an infinite timeout"
+    return got[0]
+
+
 def test_closed_neighbour_is_gone_at_once(agents) -> None:
-    a, b = _pair(agents, "closed", timeout=30.0)
+    import math
+
+    a, b = _pair(agents, "closed", timeout=math.inf)
     b.publish(0, _value(1, 0, 3))
     assert a.collect(0)[1] is not None
     b.close()
-    assert a.collect(1) == {1: None}  # not waited for: the timeout is 30 s
+    assert _collect_without_waiting_out(a, 1) == {1: None}
     assert a.alive() == frozenset()
+    c = a.counters()[1]
+    assert (c.gone, c.back, c.lost, c.received) == (1, 0, 1, 1)
 
 
 def test_a_restarted_neighbour_rejoins_and_both_get_back_in_step(agents) -> None:
@@ -476,16 +492,18 @@ def test_a_vanished_neighbour_is_waited_for_and_taken_back_when_it_is_restarted(
 
 
 def test_a_neighbour_that_finished_the_run_is_not_waited_for(agents) -> None:
-    a, b = _pair(agents, "finished", timeout=30.0, vanished_wait=30.0, final_step=1)
+    import math
+
+    a, b = _pair(agents, "finished", timeout=math.inf, vanished_wait=math.inf, final_step=1)
     for m in range(2):
         a.publish(m, _value(0, m, 3))
         b.publish(m, _value(1, m, 3))
         assert a.collect(m)[1] is not None and b.collect(m)[0] is not None
     b.close()
     a.publish(2, _value(0, 2, 3))  # a step past b's last: b is done, not coming back
-    t0 = time.monotonic()
-    assert a.collect(2) == {1: None}
-    assert time.monotonic() - t0 < 15  # not waited for (vanished_wait is 30 s)
+    assert _collect_without_waiting_out(a, 2) == {1: None}
+    c = a.counters()[1]
+    assert (c.gone, c.lost, c.received) == (1, 1, 2)
 
 
 def test_wait_ready_names_the_missing_neighbours(agents) -> None:
