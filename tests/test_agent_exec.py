@@ -17,6 +17,8 @@ from dat_runtime import config
 from dat_runtime.runtime import agent_exec
 from dat_runtime.runtime.process import AgentPlan, AgentSpec, Network
 
+from .helpers import cli
+
 
 def _plan() -> AgentPlan:
     cfg = config.load(
@@ -73,10 +75,18 @@ def test_a_plan_file_is_read_and_removed(tmp_path: Path, monkeypatch: pytest.Mon
     assert not path.exists()
 
 
-@pytest.mark.parametrize("value", ["", "pipe:3", "file:/nonexistent/x.plan"])
+@pytest.mark.parametrize("value", ["", "pipe:3", "fd3", "/tmp/x.plan"])
 def test_a_bad_plan_location_is_refused(value: str, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(agent_exec.PLAN_ENV, value)
-    with pytest.raises((SystemExit, OSError)):
+    with pytest.raises(SystemExit) as refused:
+        agent_exec.read_plan()
+    # a message as the code: printed, exit status 1
+    assert refused.value.code == f"{agent_exec.PLAN_ENV}={value!r}: expected fd:N or file:PATH"
+
+
+def test_a_missing_plan_file_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(agent_exec.PLAN_ENV, "file:/nonexistent/x.plan")
+    with pytest.raises(FileNotFoundError):
         agent_exec.read_plan()
 
 
@@ -86,8 +96,9 @@ def test_something_else_than_a_plan_is_refused(
     path = tmp_path / "x.plan"
     path.write_bytes(pickle.dumps({"agent_id": 2}))
     monkeypatch.setenv(agent_exec.PLAN_ENV, f"file:{path}")
-    with pytest.raises(SystemExit, match="not an agent plan"):
+    with pytest.raises(SystemExit) as refused:
         agent_exec.read_plan()
+    assert refused.value.code == f"{agent_exec.PLAN_ENV}: not an agent plan but a dict"
 
 
 def _maps(pid: int) -> str:
@@ -138,11 +149,6 @@ def test_the_agent_runs_lean_in_the_same_process_under_the_same_command_line() -
 
 
 def test_a_bad_configuration_is_refused_before_the_hand_over() -> None:
-    res = subprocess.run(
-        [sys.executable, "-m", "dat_runtime", "agent", "--id", "7"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = cli("agent", "--id", "7", timeout=60)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == ["error: --id 7: the graph has agents 0..3"]

@@ -3,28 +3,16 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.core import theory
 from dat_runtime.core.network import run_network
 
 from .conftest import paper
-
-
-def cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dat_runtime", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
+from .helpers import cli, trace
 
 
 def test_version_and_help() -> None:
@@ -73,9 +61,22 @@ def test_simulate_writes_the_results_contract(tmp_path: Path) -> None:
         theory.lemma4(params)[-1].tolist()
     )
     assert set(summary["final"]) >= {"error_of_mean", "error_of_mean_se", "bound", "lemma4_error"}
+    # theor:conv's bound (α/β)^n ‖r̃*‖ in closed form: β = α + ε λ2(L̄), λ2 = 1 − cos(π/4), and
+    # r̃* = r* − 2.5 = (−0.5, −1.5, 2.5, −0.5), of norm 3
+    beta = 0.5 + 0.125 * (1 - np.cos(np.pi / 4))
+    bound = (0.5 / beta) ** 4 * 3.0
+    assert summary["theory"]["bound"] == pytest.approx(bound, rel=1e-12)
+    assert summary["final"]["bound"] == pytest.approx(bound, rel=1e-12)
+    # lem4's x^{n,*} = (α A⁻¹)^n r*, A = α I + ε L̄ with L̄ = L_path / 2: its distance from r̄* 1
+    lap = np.diag([1.0, 2.0, 2.0, 1.0]) - np.diag([1.0] * 3, 1) - np.diag([1.0] * 3, -1)
+    step = 0.5 * np.linalg.inv(0.5 * np.eye(4) + 0.125 * lap / 2)
+    x_star = np.linalg.matrix_power(step, 4) @ np.array([2.0, 1.0, 5.0, 2.0])
+    lemma4_error = np.linalg.norm(x_star - 2.5)
+    assert summary["theory"]["lemma4_last_stage"] == pytest.approx(x_star.tolist(), rel=1e-12)
+    assert summary["final"]["lemma4_error"] == pytest.approx(lemma4_error, rel=1e-12)
 
-    table = pq.read_table(out_dir / "trace.parquet")
-    assert table.column_names == [
+    t = trace(out_dir)
+    assert list(t) == [
         "trial",
         "step",
         "agent",
@@ -87,8 +88,7 @@ def test_simulate_writes_the_results_contract(tmp_path: Path) -> None:
         "x_3",
         "x_4",
     ]
-    assert table.num_rows == 3 * 60 * 4
-    t = table.to_pandas() if False else {c: table.column(c).to_numpy() for c in table.column_names}
+    assert len(t["x"]) == 3 * 60 * 4
     assert np.array_equal(t["trial"][:5], [0, 0, 0, 0, 0]) and np.array_equal(
         t["agent"][:5], [0, 1, 2, 3, 0]
     )
@@ -127,9 +127,9 @@ def test_simulate_engines_write_the_same_trace(tmp_path: Path) -> None:
         assert out.returncode == 0, out.stderr
         summary = json.loads((tmp_path / engine / "summary.json").read_text())
         assert summary["config"]["simulate"]["engine"] == engine
-        traces[engine] = pq.read_table(tmp_path / engine / "trace.parquet")
+        traces[engine] = trace(tmp_path / engine)
     for column in ("x", "r", "r_hat"):
-        a, b = (t.column(column).to_numpy() for t in traces.values())
+        a, b = (t[column] for t in traces.values())
         assert a.shape == (2 * 40 * 4,) and np.abs(a - b).max() <= 1e-12
 
 
@@ -181,6 +181,11 @@ def test_inadmissible_gains_run_with_the_flag(tmp_path: Path) -> None:
         str(tmp_path / "r"),
     )
     assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["gains"]["epsilon"] == 0.7
+    # the run used that gain: its trace is the per-agent run with ε = 0.7
+    ref = run_network(paper("algorithm.epsilon=0.7", allow_inadmissible=True), 10, seed=0)
+    np.testing.assert_allclose(trace(tmp_path / "r", 10)["x"], ref.x, atol=1e-9, rtol=0)
 
 
 def test_unknown_option_is_a_usage_error() -> None:

@@ -12,28 +12,33 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.dashboard.sink import parse_target, read_scalars
 from dat_runtime.errors import ConfigError
 
-from .test_run import cli, start
+from .helpers import cli, start, trace
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 
 
-def _trace(out: Path, trial: int = 0) -> dict[str, np.ndarray]:
-    t = pq.read_table(out / "trace.parquet")
-    cols = {c: t.column(c).to_numpy() for c in t.column_names}
-    keep = cols["trial"] == trial
-    return {c: v[keep] for c, v in cols.items()}
+def _paper_ratio_n(stages: int) -> float:
+    """(α/β)^n of the paper example in closed form: β = α + ε λ2(L̄), λ2 = 1 − cos(π/4)."""
+    return (0.5 / (0.5 + 0.125 * (1 - np.cos(np.pi / 4)))) ** stages
+
+
+def _paper_lemma4_error(stages: int) -> float:
+    """‖r̄* 1 − x^{n,*}‖ of the paper example: x^{n,*} = (α A⁻¹)^n r*, A = α I + ε L_path / 2."""
+    lap = np.diag([1.0, 2.0, 2.0, 1.0]) - np.diag([1.0] * 3, 1) - np.diag([1.0] * 3, -1)
+    step = 0.5 * np.linalg.inv(0.5 * np.eye(4) + 0.125 * lap / 2)
+    x_star = np.linalg.matrix_power(step, stages) @ np.array([2.0, 1.0, 5.0, 2.0])
+    return float(np.linalg.norm(x_star - 2.5))
 
 
 def _check_recording(rrd: Path, out: Path, steps: int, n_agents: int = 4) -> None:
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
     series = read_scalars(rrd)
-    t = _trace(out)
+    t = trace(out, trial=0)
     x = t["x"].reshape(steps, n_agents)
     r = t["r"].reshape(steps, n_agents)
     r_hat = t["r_hat"].reshape(steps, n_agents)
@@ -47,7 +52,12 @@ def _check_recording(rrd: Path, out: Path, steps: int, n_agents: int = 4) -> Non
     np.testing.assert_allclose(
         series["/tracking/error_norm"][1], np.linalg.norm(err, axis=1), atol=1e-12, rtol=0
     )
-    assert np.all(np.isfinite(series["/tracking/delta"][1]))
+    # δ(k) = (α/β)^n ‖r(k) − r̄(k) 1‖ (n = 10) and Lemma 4's line, in closed form
+    delta = _paper_ratio_n(10) * np.linalg.norm(r - r.mean(axis=1, keepdims=True), axis=1)
+    np.testing.assert_allclose(series["/tracking/delta"][1], delta, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(
+        series["/tracking/lemma4"][1], _paper_lemma4_error(10), atol=1e-12, rtol=0
+    )
 
 
 def test_simulate_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None:
@@ -95,28 +105,18 @@ def test_bad_rerun_targets_are_refused(text: str) -> None:
 
 
 def test_spawn_without_a_display_says_so(tmp_path: Path) -> None:
-    import os
-
-    env_display = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "dat_runtime",
-            "simulate",
-            "--steps",
-            "5",
-            "--trials",
-            "1",
-            "--out",
-            str(tmp_path / "s"),
-            "--rerun",
-            "spawn",
-        ],
-        capture_output=True,
-        text=True,
-        env=env_display,
+    res = cli(
+        "simulate",
+        "--steps",
+        "5",
+        "--trials",
+        "1",
+        "--out",
+        str(tmp_path / "s"),
+        "--rerun",
+        "spawn",
         timeout=120,
+        unset=("DISPLAY", "WAYLAND_DISPLAY"),
     )
     assert res.returncode == 2 and "no display here" in res.stderr
 
@@ -152,8 +152,13 @@ def test_serve_binds_loopback_prints_the_url_and_stops_on_ctrl_c(tmp_path: Path)
     assert found.stdout.strip() == ""
 
 
-def test_plot_writes_the_paper_figures(tmp_path: Path) -> None:
+def test_plot_writes_the_paper_figures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The figures' lines are the series the trace gives: each agent's error in trial 0, and the
+    norms over the trials with δ(k) and Lemma 4's level in closed form."""
+    import matplotlib.figure
     import matplotlib.image
+
+    from dat_runtime.dashboard.plots import plot
 
     naive, full = tmp_path / "naive", tmp_path / "full"
     assert (
@@ -168,8 +173,37 @@ def test_plot_writes_the_paper_figures(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     for name in ("fig6-4.png", "fig6-5.png", "fig6-6.png"):
         path = figs / name
-        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
-        img = matplotlib.image.imread(path)
-        assert img.shape[0] > 200 and img.shape[1] > 400 and img.std() > 0.05  # not blank
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert matplotlib.image.imread(path).shape[:2] == (352, 880)  # 8 × 3.2 in at 110 dpi
+
+    drawn: dict[str, list[np.ndarray]] = {}  # figure name -> y data of its lines
+    save = matplotlib.figure.Figure.savefig
+
+    def keep(fig, fname, *args, **kwargs):
+        drawn[Path(fname).name] = [line.get_ydata() for ax in fig.axes for line in ax.lines]
+        return save(fig, fname, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    plot([naive, full], tmp_path / "again")
+    assert sorted(drawn) == ["fig6-4.png", "fig6-5.png", "fig6-6.png"]
+
+    def arrays(out: Path) -> tuple[np.ndarray, np.ndarray]:
+        t = trace(out)
+        return t["x"].reshape(4, 200, 4), t["r"].reshape(4, 200, 4)  # (trial, step, agent)
+
+    for name, out in (("fig6-4.png", naive), ("fig6-5.png", full)):
+        x, r = arrays(out)
+        err = x[0] - r[0].mean(axis=1, keepdims=True)
+        assert len(drawn[name]) == 4
+        for i, y in enumerate(drawn[name]):
+            np.testing.assert_allclose(y, err[:, i], atol=1e-12, rtol=0)
+    x, r = arrays(full)
+    gap = x - r.mean(axis=2, keepdims=True)
+    norm_mean, mean_norm, delta, lemma4 = drawn["fig6-6.png"]
+    np.testing.assert_allclose(norm_mean, np.linalg.norm(gap.mean(axis=0), axis=1), atol=1e-12)
+    np.testing.assert_allclose(mean_norm, np.linalg.norm(gap, axis=2).mean(axis=0), atol=1e-12)
+    spread = np.linalg.norm(r - r.mean(axis=2, keepdims=True), axis=2).mean(axis=0)
+    np.testing.assert_allclose(delta, _paper_ratio_n(10) * spread, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(lemma4, _paper_lemma4_error(10), atol=1e-12, rtol=0)
     res = cli("plot", str(tmp_path / "nothing"), "--out", str(figs))
     assert res.returncode == 2 and "not a results directory" in res.stderr

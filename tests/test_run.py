@@ -4,48 +4,36 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
+from dat_runtime.core import drops
+from dat_runtime.core.params import Params
 from dat_runtime.sim import simulate
 
 from .conftest import paper, stop
+from .helpers import Lines, cli, flood, no_children_left, start, trace
 
 
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dat_runtime", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def _injected_drops(params: Params, seed: int, steps: int) -> list[int]:
+    """Per receiving agent, how many θ_ij(m) = 0 its links draw over steps 0 … steps − 1: the
+    counter-based draws of trial 0 (eq3-2), counted here from the keys."""
+    counts = []
+    for i in range(params.n_agents):
+        nbrs = params.neighbours(i)
+        keys = drops.link_keys(seed, 0, i, np.array([j for j, _ in nbrs]), params.drop_model)
+        p = np.array([p for _, p in nbrs])
+        counts.append(sum(int((~drops.delivered(keys, p, m)).sum()) for m in range(steps)))
+    return counts
 
 
-def start(*args: str) -> subprocess.Popen[str]:
-    """``python -m dat_runtime ARGS`` in the background, stdout and stderr piped."""
-    return subprocess.Popen(
-        [sys.executable, "-m", "dat_runtime", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def _no_children_left(out: Path) -> None:
-    """No agent or monitor of this run (their command lines name its results dir) is running."""
-    found = subprocess.run(
-        ["pgrep", "-f", f"dat_runtime (agent|monitor) {out}"], capture_output=True, text=True
-    )
-    assert found.stdout.strip() == "", f"left running: {found.stdout}"
-
-
-def _trace(out: Path) -> dict[str, np.ndarray]:
-    t = pq.read_table(out / "trace.parquet")
-    return {c: t.column(c).to_numpy() for c in t.column_names}
+def _network_line(stdout: str) -> dict[str, int]:
+    """The figures of the ``network: injected drops A, lost B, late C, invalid D; …`` line."""
+    (line,) = [x for x in stdout.splitlines() if x.startswith("network: ")]
+    figures = line.removeprefix("network: ").replace(";", ",").split(", ")
+    return {name: int(value) for name, value in (f.rsplit(" ", 1) for f in figures)}
 
 
 @pytest.mark.parametrize("model", ["per-link", "per-direction"])
@@ -66,7 +54,7 @@ def test_lockstep_run_equals_the_simulator(tmp_path: Path, model: str) -> None:
     )
     assert res.returncode == 0, res.stderr
     assert "network: injected drops" in res.stdout
-    got = _trace(out)
+    got = trace(out)
     params = paper(f"network.drop_model='{model}'")
     sim = simulate(params, trials=1, steps=300, seed=17)
     assert len(got["x"]) == 300 * 4
@@ -77,8 +65,8 @@ def test_lockstep_run_equals_the_simulator(tmp_path: Path, model: str) -> None:
     assert summary["source"] == "run" and summary["complete"] is True
     net = summary["network"]["per_agent"]
     assert sum(net["lost"]) == 0 and sum(net["invalid"]) == 0
-    assert sum(net["injected_drops"]) > 0
-    _no_children_left(out)
+    assert net["injected_drops"] == _injected_drops(params, 17, 300)
+    no_children_left(out)
 
 
 def test_realtime_run_completes_and_reports_drops(tmp_path: Path) -> None:
@@ -90,22 +78,22 @@ def test_realtime_run_completes_and_reports_drops(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["clock"] == "realtime" and summary["complete"] is True
     net = summary["network"]["per_agent"]
-    # injected drops follow p = 0.5 (6 directed links × 100 steps); real losses are counted apart
-    injected = sum(net["injected_drops"])
-    assert abs(injected - 300) < 5 * np.sqrt(600 * 0.25) * 2
+    # the shim's θ is drawn whatever the network did: the injected drops are the seed's own
+    assert net["injected_drops"] == _injected_drops(paper(), 0, 100)
     # every directed link's step-m message was either received in time or lost (late ones are
-    # first counted lost); the shim's θ is drawn whatever the network did
+    # first counted lost); most are received
     assert sum(net["received"]) + sum(net["lost"]) == 600
+    assert sum(net["lost"]) < 300, net
     assert summary["network"]["missing_telemetry"] == 0
-    assert "lost" in res.stdout
-    _no_children_left(out)
+    printed = _network_line(res.stdout)
+    assert printed["injected drops"] == sum(net["injected_drops"])
+    assert (printed["lost"], printed["late"]) == (sum(net["lost"]), sum(net["late"]))
+    assert printed["invalid"] == sum(net["invalid"]) and printed["missing telemetry"] == 0
+    no_children_left(out)
 
 
 def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> None:
     """A separate program publishes z_i on the documented keys; the agents track their average."""
-    import threading
-    import time
-
     import zenoh
 
     from dat_runtime.core import theory
@@ -115,24 +103,16 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
     refs = np.array([1.0, 2.0, 3.0, 4.0])
     run, out = "external", tmp_path / "ext"
     (port,) = free_tcp_ports(1)
-    stop = threading.Event()
-    sent = [0]
+    rng = np.random.default_rng(0)
     with zenoh.open(make_config(listen=[loopback(port)])) as session:
         pubs = [session.declare_publisher(keys.measurement(run, i)) for i in range(4)]
 
-        def sensor_gateway() -> None:
-            rng, seq = np.random.default_rng(0), 0
-            while not stop.is_set():
-                for i, pub in enumerate(pubs):
-                    z = refs[i] + 0.1 * rng.normal()
-                    pub.put(codec.encode(codec.Kind.MEASUREMENT, codec.run_id(run), i, seq, 0, [z]))
-                seq += 1
-                sent[0] = seq
-                time.sleep(0.002)
+        def sensor_gateway(seq: int) -> None:
+            for i, pub in enumerate(pubs):
+                z = refs[i] + 0.1 * rng.normal()
+                pub.put(codec.encode(codec.Kind.MEASUREMENT, codec.run_id(run), i, seq, 0, [z]))
 
-        feeder = threading.Thread(target=sensor_gateway)
-        feeder.start()
-        try:
+        with flood(sensor_gateway, pause_s=0.002) as sent:
             res = cli(
                 "run",
                 "--steps",
@@ -150,12 +130,9 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
                 "--out",
                 str(out),
             )
-        finally:
-            stop.set()
-            feeder.join()
     assert res.returncode == 0, res.stderr
     assert sent[0] > 100
-    got = _trace(out)
+    got = trace(out)
     assert np.isnan(got["r"]).all()  # the true reference is unknown to the agents
     r_hat = got["r_hat"].reshape(1500, 4)
     np.testing.assert_allclose(r_hat[-500:].mean(axis=0), refs, atol=0.1)
@@ -169,7 +146,7 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
     x_star = theory.lemma4(params)[-1]
     x_n = got["x"].reshape(1500, 4)
     np.testing.assert_allclose(x_n[-500:].mean(axis=0), x_star, atol=0.15)
-    _no_children_left(out)
+    no_children_left(out)
 
 
 @pytest.mark.parametrize("whole_group", [False, True])
@@ -179,44 +156,26 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
     """SIGINT to the launcher alone, or to its whole process group as a terminal's Ctrl-C does."""
     import os
     import signal
-    import threading
 
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen(
-        [
-            *(sys.executable, "-m", "dat_runtime", "run", "--steps", "1000000"),
-            *("--out", str(out)),  # telemetry in the default batches (50 steps)
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    err_lines: list[str] = []
-    progressing = threading.Event()
-
-    def read_stderr() -> None:
-        for line in proc.stderr:
-            err_lines.append(line)
-            if line.startswith("step "):  # the monitor's progress: steps are being recorded
-                progressing.set()
-
-    reader = threading.Thread(target=read_stderr)
-    reader.start()
+    # telemetry in the default batches (50 steps)
+    proc = start("run", "--steps", "1000000", "--out", str(out), new_session=True)
+    err = Lines(proc.stderr)
     try:
-        assert progressing.wait(90), "".join(err_lines)
+        # the monitor's progress: steps are being recorded
+        assert err.wait_for(lambda line: line.startswith("step "), 90), err.text()
         if whole_group:
             os.killpg(proc.pid, signal.SIGINT)
         else:
             proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 130, "".join(err_lines)
+        assert proc.wait(timeout=60) == 130, err.text()
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-        reader.join(10)
-    assert any("stopped" in line for line in err_lines)
-    assert not any("Traceback" in line for line in err_lines), "".join(err_lines)
-    _no_children_left(out)
+        err.until_closed(10)
+    assert any("stopped" in line for line in err.lines)
+    assert not any("Traceback" in line for line in err.lines), err.text()
+    no_children_left(out)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["complete"] is False
     recorded = summary["steps_recorded"]
@@ -225,18 +184,11 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
     # agent's steps are there without a hole up to the one it stopped at.  In lockstep an agent
     # is at most one step ahead of each neighbour, so they stop within the graph's diameter
     # (3 here) of each other (the bound allows one more)
-    x = _trace(out)["x"].reshape(recorded, 4)
+    x = trace(out)["x"].reshape(recorded, 4)
     held = np.isfinite(x)
     last = [int(np.flatnonzero(held[:, i])[-1]) + 1 for i in range(4)]
     assert all(held[: last[i], i].all() for i in range(4)), last
     assert max(last) == recorded and min(last) >= recorded - 4, last
-
-
-def _agents_running(out: Path) -> int:
-    found = subprocess.run(
-        ["pgrep", "-f", f"dat_runtime agent {out}"], capture_output=True, text=True
-    )
-    return len(found.stdout.split())
 
 
 def test_router_starts_announces_and_stops_on_sigterm() -> None:
@@ -251,8 +203,7 @@ def test_router_starts_announces_and_stops_on_sigterm() -> None:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop(proc, grace_s=0)
 
 
 def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
@@ -287,7 +238,7 @@ def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
     finally:
         for p in [*procs, router]:
             stop(p, grace_s=10)
-    got = _trace(out)
+    got = trace(out)
     sim = simulate(paper(), trials=1, steps=120, seed=4)
     np.testing.assert_allclose(got["x"].reshape(120, 4), sim.x[:, 0], atol=1e-9, rtol=0)
 

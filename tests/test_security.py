@@ -13,13 +13,11 @@ import json
 import os
 import signal
 import stat
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 import zenoh
 from cryptography import x509
@@ -31,7 +29,7 @@ from dat_runtime.transport import codec, keys
 from dat_runtime.transport.zenoh_transport import free_tcp_ports, make_config
 
 from .conftest import paper, stop
-from .test_run import cli, start
+from .helpers import Lines, agent_pid, cli, flood, monitor_pid, start, trace
 
 
 def _json5(path: Path) -> dict:
@@ -189,12 +187,20 @@ def test_an_agents_certificate_publishes_only_on_its_own_keys(
     heard: list[tuple[str, bytes]] = []
     tokens: list[tuple[str, zenoh.SampleKind]] = []
     tel: list[str] = []
+    measured: list[str] = []  # agent 2's fake measurements for agent 3, if any got through
+
+    def measure(sample: zenoh.Sample) -> None:
+        measured.append(str(sample.key_expr))
+
+    every_measurement = f"dat/{run}/agent/*/measurement"
     with (
         _open(layout.agent_config(3), retry=True) as a3,
         _open(layout.monitor_config(), retry=True) as mon,
         _open(layout.agent_config(2), retry=True) as a2,
     ):
         subs = [
+            a3.declare_subscriber(every_measurement, measure),
+            mon.declare_subscriber(every_measurement, measure),
             a3.declare_subscriber(
                 keys.all_predicted(run),
                 lambda s: heard.append((str(s.key_expr), s.payload.to_bytes())),
@@ -223,10 +229,11 @@ def test_an_agents_certificate_publishes_only_on_its_own_keys(
         while (len(heard) < 50 or len(tel) < 50) and time.monotonic() < end:
             time.sleep(0.01)
         time.sleep(0.3)  # anything the router let through would be in by now
-        got = (list(heard), list(tel), list(tokens))
+        got = (list(heard), list(tel), list(tokens), list(measured))
         for obj in (*subs, token_2, token_3, own):
             obj.undeclare()
-    heard, tel, tokens = got
+    heard, tel, tokens, measured = got
+    assert measured == []
     assert heard == [(keys.predicted(run, 2), b"own %d" % k) for k in range(50)]
     assert tel == [keys.telemetry(run, 2)] * 50
     assert tokens == [(keys.alive(run, 2), zenoh.SampleKind.PUT)]
@@ -248,10 +255,6 @@ def _secured_run(layout: security.Layout, out: Path, run: str, steps: int, seed:
     )
 
 
-def _x(out: Path, steps: int) -> np.ndarray:
-    return pq.read_table(out / "trace.parquet").column("x").to_numpy().reshape(steps, 4)
-
-
 def test_a_secured_run_equals_the_plain_run(
     secured: tuple[security.Layout, str], tmp_path: Path
 ) -> None:
@@ -261,7 +264,7 @@ def test_a_secured_run_equals_the_plain_run(
     res = _secured_run(layout, out, "secured", steps, seed)
     assert res.returncode == 0, res.stderr
     sim = simulate(paper(), trials=1, steps=steps, seed=seed)
-    np.testing.assert_allclose(_x(out, steps), sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(trace(out, steps)["x"], sim.x[:, 0], atol=1e-9, rtol=0)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True
     net = summary["network"]["per_agent"]
@@ -277,7 +280,6 @@ def test_agent_2s_certificate_cannot_inject_agent_3s_predictions_into_a_run(
     layout, _ = secured
     run, steps, seed, n = "rogue2", 300, 8, paper().stages
     rid = codec.run_id(run)
-    stop = threading.Event()
     sent = {"spoofed": 0, "garbage": 0}
     real: list[int] = []  # agent 0's genuine predictions, heard by the rogue: it is inside
     with _open(layout.agent_config(2), retry=True) as rogue:
@@ -285,32 +287,24 @@ def test_agent_2s_certificate_cannot_inject_agent_3s_predictions_into_a_run(
         pub = rogue.declare_publisher(keys.predicted(run, 3))
         rng = np.random.default_rng(1)
 
-        def flood() -> None:
-            while not stop.is_set():
-                for step in range(steps):
-                    if stop.is_set():
-                        break
-                    pub.put(codec.encode_prediction(rid, 3, step, rng.normal(size=n) * 1e3))
-                    pub.put(rng.bytes(int(rng.integers(0, 100))))
-                    sent["spoofed"] += 1
-                    sent["garbage"] += 1
-                    time.sleep(0.0005)
+        def spoof(i: int) -> None:
+            pub.put(codec.encode_prediction(rid, 3, i % steps, rng.normal(size=n) * 1e3))
+            pub.put(rng.bytes(int(rng.integers(0, 100))))
+            sent["spoofed"] += 1
+            sent["garbage"] += 1
 
-        thread = threading.Thread(target=flood)
-        thread.start()
         try:
-            out = tmp_path / "attacked"
-            res = _secured_run(layout, out, run, steps, seed)
+            with flood(spoof, pause_s=0.0005):
+                out = tmp_path / "attacked"
+                res = _secured_run(layout, out, run, steps, seed)
         finally:
-            stop.set()
-            thread.join()
             sub.undeclare()
             pub.undeclare()
     assert res.returncode == 0, res.stderr
     assert min(sent.values()) > 100, sent
     assert len(real) > 100  # the rogue was connected and admitted as agent 2 the whole time
     sim = simulate(paper(), trials=1, steps=steps, seed=seed)
-    np.testing.assert_allclose(_x(out, steps), sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(trace(out, steps)["x"], sim.x[:, 0], atol=1e-9, rtol=0)
     net = json.loads((out / "summary.json").read_text())["network"]["per_agent"]
     # a spoofed prediction that got through would be counted (invalid, late) or used (trace)
     assert sum(net["invalid"]) == 0 and sum(net["late"]) == 0 and sum(net["lost"]) == 0
@@ -367,9 +361,6 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
     from dat_runtime.core import theory
     from dat_runtime.runtime import journal as jr
 
-    from .test_faults import _agent_pid, _Lines
-    from .test_recovery import _monitor_pid
-
     layout, _ = secured
     steps, seed, victim, out = 4000, 11, 2, tmp_path / "recover"
     args = ["run", "--security-dir", str(layout.root), "--steps", str(steps), "--seed", str(seed)]
@@ -378,20 +369,20 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
     args += ["--set", "runtime.telemetry_every=10"]
     proc = start(*args)
     try:
-        err = _Lines(proc.stderr)
+        err = Lines(proc.stderr)
         journal = out / jr.NAME
         end = time.monotonic() + 120
         while not (journal.exists() and journal.stat().st_size > 20_000):
             assert proc.poll() is None and time.monotonic() < end, err.text()
             time.sleep(0.02)
-        pid = _monitor_pid(out)
+        pid = monitor_pid(out)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         assert err.wait_for(lambda x: "restarting it" in x, 60), err.text()
-        pid = _agent_pid(proc.pid, victim)
+        pid = agent_pid(proc.pid, victim)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
-        stdout = _Lines(proc.stdout)
+        stdout = Lines(proc.stdout)
         proc.wait(timeout=240)
         stdout.until_closed(30)
         err.until_closed(30)
@@ -410,9 +401,8 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
     assert a["neighbours_saw_gone"] == 2 and a["neighbours_saw_back"] == 2
     start_step = a["rejoined_at"]
     assert 0 < start_step < steps - 1000
-    t = pq.read_table(out / "trace.parquet")
-    x = t.column("x").to_numpy().reshape(steps, 4)
-    r = t.column("r").to_numpy().reshape(steps, 4)
+    t = trace(out, steps)
+    x, r = t["x"], t["r"]
     for i in (0, 1, 3):
         assert np.isfinite(x[:, i]).all(), i
     assert np.isfinite(x[start_step:, victim]).all()
