@@ -25,10 +25,10 @@ from .helpers import Lines, agent_pid, start, trace
 
 
 # hold_s: the launcher is stopped (SIGSTOP) that long right after the kill, so the restart comes
-# late.  Lockstep: agent 3, the leaf beyond agent 2, is then isolated; it used to run alone through
-# the rest of the run in about a second, the restarted agent found it finished, and agents 0-1-2
-# tracked the average of their own three references, not of the four (error 4.2 against the bound
-# 1.48; 2 of 12 runs without the hold, when the restart was slow).  It now waits for agent 2.
+# late.  Lockstep rule it checks: agent 3, the leaf beyond agent 2, is then isolated and must wait
+# for agent 2 (up to runtime.restart_wait_s), not run alone to the end of the run; otherwise the
+# restarted agent finds it finished and agents 0-1-2 track the average of their own three
+# references, not of the four.
 @pytest.mark.parametrize(
     ("clock", "steps", "hold_s"),
     [("lockstep", 5000, 2.0), ("realtime", 2500, 0.0)],
@@ -242,8 +242,8 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
         for link in rep["links"].values():
             # the outage is counted as lost on every link (a clean run loses none).  Not a share
-            # of the outage's steps: a client cut off from its router holds until it is back, so
-            # fewer steps pass (one clean CI run: 15 lost in a 0.76 s outage of 38 periods)
+            # of the outage's periods: a client cut off from its router holds until it is back,
+            # so fewer steps pass than periods of the outage
             assert link["lost"] >= 1, rep
             assert link["received"] > steps / 2, rep  # and the exchange came back
     assert np.isfinite(x[-1]).all()

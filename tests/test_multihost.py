@@ -129,8 +129,8 @@ def test_a_cut_link_shows_as_lost_messages_and_the_others_miss_no_step(
     Its neighbours take a2 for gone after the lease and go on; a2, cut off from the router, holds;
     after the link is back a2 reconnects, is behind, and runs up to the others without waiting
     for the messages of the outage while they wait for it (the lockstep resynchronisation of
-    transport.zenoh_transport).  Before that rule the two sides could wait out the 10 s timeout on
-    each other at every step after the partition healed.
+    transport.zenoh_transport), so neither side waits out its timeout on the other at the steps
+    after the partition heals.
     """
     import json
     import time

@@ -1,4 +1,4 @@
-"""Counter-based draws (DESIGN §3): pure functions of their coordinates, right statistics."""
+"""Counter-based draws (docs/design.md §3): pure functions of their coordinates, right moments."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from .conftest import paper
 
 
 def test_paper_example_reference_numbers() -> None:
-    """DESIGN §5: L̄ = 0.5 L_path, λ2 = 1 − cos(π/4), d̄_max = 1, α/β ≈ 0.9318."""
+    """docs/design.md §5: L̄ = 0.5 L_path, λ2 = 1 − cos(π/4), d̄_max = 1, α/β ≈ 0.9318."""
     params = paper()
     th = theory.analyse(params)
     assert th.lambda2 == pytest.approx(1 - np.cos(np.pi / 4), rel=1e-12)
