@@ -1,4 +1,4 @@
-"""Counter-based draws (docs/design.md §3): pure functions of their coordinates, right moments."""
+"""Counter-based draws (docs/design.md §3): pure functions of their counters, right statistics."""
 
 from __future__ import annotations
 
