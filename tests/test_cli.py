@@ -208,9 +208,8 @@ def test_rerun_save_as_two_words_or_one_writes_the_dashboard(tmp_path: Path, for
     args = [a.format(rrd) for a in form]
     out = cli("simulate", "--trials", "2", "--steps", "30", *args, "--out", str(tmp_path / "r"))
     assert out.returncode == 0, out.stderr
-    t = pq.read_table(tmp_path / "r" / "trace.parquet")  # ordered by trial, step, agent
-    assert (t.column("trial").to_numpy()[: 30 * 4] == 0).all()
-    x, r = (t.column(c).to_numpy()[: 30 * 4].reshape(30, 4) for c in ("x", "r"))
+    t = trace(tmp_path / "r", steps=30, trial=0)
+    x, r = t["x"], t["r"]
     steps, error_norm = read_scalars(rrd)["/tracking/error_norm"]
     assert steps.tolist() == list(range(30))
     expected = np.linalg.norm(x - r.mean(axis=1, keepdims=True), axis=1)

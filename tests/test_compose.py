@@ -20,7 +20,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -28,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime import config
@@ -43,6 +41,7 @@ from tests.containers import (  # noqa: F401  (fixtures)
     run,
     runtime_image,
 )
+from tests.helpers import cli, trace
 
 pytestmark = pytest.mark.slow
 
@@ -123,11 +122,6 @@ def project(engine: Engine, runtime_image: str, tmp_path: Path) -> Iterator[Proj
         p.compose("down", "-v", "--timeout", "10", check=False)
 
 
-def _trace(out: Path, steps: int) -> dict[str, np.ndarray]:
-    t = pq.read_table(out / "trace.parquet")
-    return {c: t.column(c).to_numpy().reshape(steps, 4) for c in ("x", "r", "r_hat")}
-
-
 def _exited(p: Project, service: str) -> bool:
     return p.inspect(service)["State"]["Status"] == "exited"
 
@@ -174,7 +168,7 @@ def test_compose_up_runs_the_paper_example_and_down_leaves_nothing(
     p.compose("cp", "monitor:/results/run", str(out))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["source"] == "run" and summary["complete"] is True
-    got = _trace(out, steps)
+    got = trace(out, steps=steps)
     sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
     np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
     np.testing.assert_allclose(got["r"], sim.r[:, 0], atol=1e-12, rtol=0)
@@ -190,11 +184,8 @@ def test_a_monitor_whose_viewer_is_absent_exits_0_with_its_results(tmp_path: Pat
     """The dashboard override's monitor without its viewer: the run and the results go on, the
     sink drops the dashboard data instead of flushing it (said in one line), exit status 0."""
     out = tmp_path / "run"
-    res = subprocess.run(
-        [sys.executable, "-m", "dat_runtime", "run", "--steps", "40", "--out", str(out),
-         "--rerun", "connect rerun+http://viewer.invalid:9876/proxy"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    res = cli("run", "--steps", "40", "--out", str(out),
+              "--rerun", "connect rerun+http://viewer.invalid:9876/proxy")  # fmt: skip
     said = res.stdout + res.stderr
     assert res.returncode == 0, said
     assert "viewer at rerun+http://viewer.invalid:9876/proxy is not reachable" in said
@@ -315,7 +306,7 @@ def test_two_sites_joined_by_the_router(project: Project, tmp_path: Path) -> Non
         assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
     out = tmp_path / "results-run"
     p.compose("cp", "monitor:/results/run", str(out))
-    got = _trace(out, steps)
+    got = trace(out, steps=steps)
     sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
     np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
     p.compose("down", "-v", "--timeout", "10")

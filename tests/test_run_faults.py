@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from dat_runtime.sim import simulate
 
 from .conftest import paper
+from .helpers import cli, trace
 
 BURST = "network.burst={p_good_to_bad=0.1, p_bad_to_good=0.3, loss_good=0.05, loss_bad=0.9}"
 
@@ -29,13 +27,10 @@ def test_lockstep_run_with_latency_and_bursts_equals_the_simulator(
 ) -> None:
     out = tmp_path / "run"
     steps, seed = 300, 17
-    args = [sys.executable, "-m", "dat_runtime", "run", "--steps", str(steps), "--seed", str(seed)]
-    for s in sets:
-        args += ["--set", s]
-    res = subprocess.run([*args, "--out", str(out)], capture_output=True, text=True, timeout=300)
+    sets_args = [a for s in sets for a in ("--set", s)]
+    res = cli("run", "--steps", str(steps), "--seed", str(seed), *sets_args, "--out", str(out))
     assert res.returncode == 0, res.stderr
-    t = pq.read_table(out / "trace.parquet")
-    got = {c: t.column(c).to_numpy() for c in ("x", "r", "r_hat")}
+    got = trace(out)
     params = paper(*sets)
     sim = simulate(params, trials=1, steps=steps, seed=seed)
     np.testing.assert_allclose(got["x"].reshape(steps, 4), sim.x[:, 0], atol=1e-9, rtol=0)

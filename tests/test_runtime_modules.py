@@ -17,6 +17,8 @@ from dat_runtime.runtime import protocol
 from dat_runtime.runtime.clock import Realtime
 from dat_runtime.runtime.health import Heartbeat
 
+from .helpers import cli
+
 # -- the launcher protocol: what one side writes, the other reads --------------------------------
 
 
@@ -125,12 +127,7 @@ def test_a_bad_heartbeat_interval_is_a_config_error(tmp_path: Path, interval_s: 
 
 def test_the_cli_prints_a_heartbeat_error_as_one_line_and_exits_2(tmp_path: Path) -> None:
     path = tmp_path / "no" / "such" / "dir" / "hb.json"
-    res = subprocess.run(
-        [sys.executable, "-m", "dat_runtime", "router", "--heartbeat", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = cli("router", "--heartbeat", str(path), timeout=60)
     assert res.returncode == 2
     assert res.stderr.splitlines() == [
         f"error: heartbeat {path}: cannot write: No such file or directory"

@@ -22,19 +22,13 @@ from dat_runtime import sweeps as sweep
 from dat_runtime.errors import ConfigError
 
 from .conftest import paper, stop, wait_for
+from .helpers import cli, start
 
 BIN = Path(sys.executable).parent
 GRID = ["network.drop_prob=0.0,0.3", "algorithm.tau=0,5"]
 SMALL = ["--trials", "6", "--steps", "60", "--seed", "9"]
 FIGURES = ["error_of_mean", "error_of_mean_se", "mean_error_norm", "mean_error_norm_se",
            "delta", "max_lemma4_z", "bound", "lemma4_error"]  # fmt: skip
-
-
-def cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dat_runtime", *args], capture_output=True, text=True,
-        timeout=timeout,
-    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -249,8 +243,7 @@ def test_ctrl_c_keeps_finished_points_and_the_next_run_resumes(
     out = tmp_path / "s"
     args = ["sweep", "--grid", "network.drop_prob=0.0,0.1,0.2,0.3,0.4,0.5,0.6,0.7", "--trials",
             "20", "--steps", "1500", "--scheduler", scheduler, "--out", str(out)]  # fmt: skip
-    proc = subprocess.Popen([sys.executable, "-m", "dat_runtime", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = start(*args)
     try:
         points = out / "points"
         wait_for(lambda: points.is_dir() and any(not p.name.startswith(".")
