@@ -11,13 +11,20 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 import pytest
 
 from dat_runtime import settings
+from dat_runtime.core.agent import AgentCore
 from dat_runtime.results import read_trace
+from dat_runtime.runtime.agent import run_agent
+from dat_runtime.runtime.clock import Lockstep
+from dat_runtime.runtime.monitor import TraceAssembler
+from dat_runtime.runtime.sensor import SimulatedSensor
+from dat_runtime.transport.inprocess import InProcessHub
+from dat_runtime.transport.shim import FaultShim, GilbertElliott
 
 PYTHON_M = (sys.executable, "-m", "dat_runtime")
 
@@ -193,3 +200,59 @@ def no_children_left(out: Path) -> None:
         ["pgrep", "-f", f"dat_runtime (agent|monitor) {out}"], capture_output=True, text=True
     )
     assert found.stdout.strip() == "", f"left running: {found.stdout}"
+
+
+def inprocess_run(params: Any, steps: int, seed: int, telemetry_every: int = 1) -> tuple[Any, list]:
+    """Every agent's loop (:func:`~dat_runtime.runtime.agent.run_agent`) behind its fault shim
+    (the params' drops, latency and bursts) over the in-process transport, one lockstep thread
+    per agent; returns the monitor's assembled trace and each agent's result."""
+    asm = TraceAssembler(params, steps)
+    lock = threading.Lock()
+
+    def sink(msg: Any) -> None:
+        with lock:
+            assert asm.add(msg.agent, msg.step, np.array(msg.values))
+
+    hub = InProcessHub(
+        {i: [j for j, _ in params.neighbours(i)] for i in range(params.n_agents)},
+        n=params.stages,
+        timeout=30.0,
+        telemetry_sink=sink,
+    )
+    transports = [hub.transport(i) for i in range(params.n_agents)]
+    results: list = [None] * params.n_agents
+    errors: list[BaseException] = []
+    burst = None if params.burst is None else GilbertElliott(*params.burst)
+
+    def agent(i: int) -> None:
+        drop = {j: p for j, p in params.neighbours(i)}
+        with FaultShim(
+            transports[i],
+            seed=seed,
+            drop_prob=drop,
+            model=params.drop_model,
+            latency=params.latency,
+            burst=burst,
+            tau=params.tau,
+            stages=params.stages,
+        ) as t:
+            try:
+                results[i] = run_agent(
+                    AgentCore(params, i, command=t.command),
+                    t,
+                    Lockstep(),
+                    SimulatedSensor(params, i, seed),
+                    steps,
+                    telemetry_every=telemetry_every,
+                )
+            except BaseException as err:  # surfaced below
+                errors.append(err)
+
+    threads = [threading.Thread(target=agent, args=(i,)) for i in range(params.n_agents)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors, errors
+    assert all(not t.is_alive() for t in threads)
+    return asm, results

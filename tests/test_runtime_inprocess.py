@@ -2,74 +2,25 @@
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
-from dat_runtime.runtime.agent import run_agent
-from dat_runtime.runtime.clock import Lockstep
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import SimulatedSensor
 from dat_runtime.sim import simulate
-from dat_runtime.transport.inprocess import InProcessHub
-from dat_runtime.transport.shim import FaultShim
 
 from .conftest import paper
-
-
-def _run_threads(params, steps: int, seed: int, telemetry_every: int = 1):
-    asm = TraceAssembler(params, steps)
-    lock = threading.Lock()
-
-    def sink(msg) -> None:
-        with lock:
-            assert asm.add(msg.agent, msg.step, np.array(msg.values))
-
-    hub = InProcessHub(
-        {i: [j for j, _ in params.neighbours(i)] for i in range(params.n_agents)},
-        n=params.stages,
-        timeout=30.0,
-        telemetry_sink=sink,
-    )
-    transports = [hub.transport(i) for i in range(params.n_agents)]
-    results = [None] * params.n_agents
-    errors: list[BaseException] = []
-
-    def agent(i: int) -> None:
-        drop = {j: p for j, p in params.neighbours(i)}
-        with FaultShim(transports[i], seed=seed, drop_prob=drop, model=params.drop_model) as t:
-            try:
-                results[i] = run_agent(
-                    AgentCore(params, i),
-                    t,
-                    Lockstep(),
-                    SimulatedSensor(params, i, seed),
-                    steps,
-                    telemetry_every=telemetry_every,
-                )
-            except BaseException as err:  # surfaced below
-                errors.append(err)
-
-    threads = [threading.Thread(target=agent, args=(i,)) for i in range(params.n_agents)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(60)
-    assert not errors, errors
-    assert all(not t.is_alive() for t in threads)
-    return asm, results
+from .helpers import inprocess_run
 
 
 @pytest.mark.parametrize(("model", "every"), [("per-link", 1), ("per-direction", 7)])
 def test_agent_loop_over_shim_equals_simulator(model: str, every: int) -> None:
     params = paper(f"network.drop_model='{model}'")
     steps, seed = 150, 21
-    asm, results = _run_threads(params, steps, seed, telemetry_every=every)
+    asm, results = inprocess_run(params, steps, seed, telemetry_every=every)
     sim = simulate(params, trials=1, steps=steps, seed=seed, all_stages=True)
     assert asm.done() and asm.duplicates == 0 and asm.rejected == 0
     np.testing.assert_allclose(asm.stages, sim.stages[:, 0], atol=1e-9, rtol=0)

@@ -7,79 +7,19 @@ simulator's two engines must reproduce its trace; trials split over calls must g
 
 from __future__ import annotations
 
-import threading
 import warnings
 
 import numpy as np
 import pytest
 
 from dat_runtime import config
-from dat_runtime.core.agent import AgentCore
 from dat_runtime.errors import ConfigError
-from dat_runtime.runtime.agent import run_agent
-from dat_runtime.runtime.clock import Lockstep
-from dat_runtime.runtime.monitor import TraceAssembler
-from dat_runtime.runtime.sensor import SimulatedSensor
 from dat_runtime.sim import simulate
-from dat_runtime.transport.inprocess import InProcessHub
-from dat_runtime.transport.shim import FaultShim, GilbertElliott
 
 from .conftest import paper
+from .helpers import inprocess_run
 
 BURST = "network.burst={p_good_to_bad=0.1, p_bad_to_good=0.3, loss_good=0.05, loss_bad=0.9}"
-
-
-def _shim_run(params, steps: int, seed: int) -> TraceAssembler:
-    """Every agent's loop over the shim with the params' latency and burst, in threads."""
-    asm = TraceAssembler(params, steps)
-    lock = threading.Lock()
-
-    def sink(msg) -> None:
-        with lock:
-            assert asm.add(msg.agent, msg.step, np.array(msg.values))
-
-    hub = InProcessHub(
-        {i: [j for j, _ in params.neighbours(i)] for i in range(params.n_agents)},
-        n=params.stages,
-        timeout=30.0,
-        telemetry_sink=sink,
-    )
-    transports = [hub.transport(i) for i in range(params.n_agents)]
-    errors: list[BaseException] = []
-    burst = None if params.burst is None else GilbertElliott(*params.burst)
-
-    def agent(i: int) -> None:
-        drop = {j: p for j, p in params.neighbours(i)}
-        with FaultShim(
-            transports[i],
-            seed=seed,
-            drop_prob=drop,
-            model=params.drop_model,
-            latency=params.latency,
-            burst=burst,
-            tau=params.tau,
-            stages=params.stages,
-        ) as t:
-            try:
-                run_agent(
-                    AgentCore(params, i, command=t.command),
-                    t,
-                    Lockstep(),
-                    SimulatedSensor(params, i, seed),
-                    steps,
-                    telemetry_every=5,
-                )
-            except BaseException as err:  # surfaced below
-                errors.append(err)
-
-    threads = [threading.Thread(target=agent, args=(i,)) for i in range(params.n_agents)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(60)
-    assert not errors, errors
-    assert asm.done()
-    return asm
 
 
 CASES = [
@@ -98,7 +38,8 @@ def test_simulator_equals_the_agent_loop_over_the_shim(
     sets = [f"network.drop_model='{model}'", "network.drop_prob=0.3", latency]
     params = paper(*sets, *([burst] if burst else []))
     steps, seed = 120, 11
-    asm = _shim_run(params, steps, seed)
+    asm, _ = inprocess_run(params, steps, seed, telemetry_every=5)
+    assert asm.done()
     sim = simulate(params, trials=1, steps=steps, seed=seed, all_stages=True, engine=engine)
     np.testing.assert_allclose(asm.stages, sim.stages[:, 0], atol=1e-9, rtol=0)
     np.testing.assert_allclose(asm.r_hat, sim.r_hat[:, 0], atol=1e-9, rtol=0)
