@@ -23,6 +23,10 @@ publisher has matching subscribers (a put right after a remote subscriber appear
 ``wait_telemetry_ready(timeout)`` waits for the monitor's liveliness token, declared after its
 telemetry subscriber (early telemetry would be recovered from the cache anyway).
 
+The neighbour rules below are decided by :mod:`dat_runtime.transport.neighbours`, a pure state
+machine (events with their time in, decisions and queries out); this class feeds it what the
+subscribers, the liveliness subscriber and the queries bring, and sends the queries it asks for.
+
 ``collect(m)`` (lockstep) takes what was queued and waits, woken by each arrival, until every live
 neighbour's step-m message is in.  A neighbour whose token disappears (process exit,
 SIGKILL: ~ms; a hung process or a cut link: after the session lease) or that stays silent for
@@ -101,7 +105,6 @@ neighbours', or connect every agent to a router (a Python session in router mode
 from __future__ import annotations
 
 import json
-import math
 import queue
 import socket
 import time
@@ -118,6 +121,7 @@ from numpy.typing import NDArray
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.base import Inbox, LinkCounters
+from dat_runtime.transport.neighbours import ANSWER_DEPTH, Ask, Neighbours
 
 __all__ = [
     "Mode",
@@ -128,8 +132,6 @@ __all__ = [
 ]
 
 Mode = Literal["peer", "client", "router"]
-
-_ANSWER_DEPTH = 4  # predictions an agent's answer holds: its last ones
 
 
 def loopback(port: int) -> str:
@@ -277,27 +279,24 @@ class ZenohTransport:
         self._agent = agent
         self._neighbours = nb
         self._n = n
-        self.timeout = float(timeout)
-        self._window = window
         self._recheck = float(recheck)  # the longest collect sleeps between looks at its timers
-        self._counters = {j: LinkCounters() for j in nb}
-        self._pending: dict[int, dict[int, NDArray[np.float64]]] = {j: {} for j in nb}
-        self._alive: set[int] = set()
-        self._gone_since: dict[int, float] = {}  # neighbour -> when its token disappeared
-        self._grace = float(gone_grace)
-        self._step = 0  # the step messages are validated against while draining
         self._closed = False
-        now = time.monotonic()
-        self._in_step: set[int] = set() if rejoin else set(nb)  # see "out of step" above
-        self._newest: dict[int, int] = {}  # j -> newest step heard from j since it left step
-        self._heard = dict.fromkeys(nb, now)  # j -> when j was last heard from (or came back)
-        self._asked: dict[int, float] = {}  # j -> when j was last asked for its newest prediction
-        # j -> when the newest query j answered in full was asked (not when the answer came in:
-        # an answer to an older query may arrive after a newer one is asked)
-        self._answered_at: dict[int, float] = {}
-        # j -> when j was first seen at or past the step being collected (see _waits_for)
-        self._past_at: dict[int, float] = {}
-        self._seen: set[int] = set()  # neighbours whose token was seen at least once
+        # the neighbour rules (:mod:`dat_runtime.transport.neighbours`): this class feeds them the
+        # events and carries out their actions
+        self._rules = Neighbours(
+            nb,
+            run_id=self._run_id,
+            n=n,
+            now=time.monotonic(),
+            timeout=timeout,
+            window=window,
+            gone_grace=gone_grace,
+            ask_every=ask_every,
+            rejoin=rejoin,
+            hold_when_cut_off=hold_when_cut_off,
+            final_step=final_step,
+            vanished_wait=vanished_wait,
+        )
         # (j, payload or None: the answer is complete, when the query was asked), filled by the
         # query callbacks
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
@@ -306,23 +305,11 @@ class ZenohTransport:
         self._inbox: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
         self._live_queue: deque[zenoh.Sample] = deque()
         self._inbox_cap = capacity * max(1, len(nb))
-        self._last_answer: dict[int, deque[bytes]] = {}  # j -> the newest answers j gave
-        self._recovered: dict[int, set[int]] = {j: set() for j in nb}  # steps held from answers
-        # steps lately taken from answers, whose copies on the key may still come
-        self._from_answers: dict[int, deque[int]] = {j: deque(maxlen=64) for j in nb}
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
-        self._final_step = final_step  # the run's last step: a neighbour heard at it is done
-        self._finished: set[int] = set()  # neighbours whose final-step message was heard
-        self._lockstep = True  # the current collect has no deadline
-        self._vanished_wait = float(vanished_wait)
-        self._vanished_at: dict[int, float] = {}  # j -> when its token was last seen to vanish
-        self._cut_off_at = -math.inf  # when this session was last seen without a router
-        # the neighbours' tokens come back after the router: within ~1 s idle, later under load
-        self._reconnect_grace = 3.0
         # the newest prediction payloads put, for the queryable: a few, so a neighbour one step
         # behind also gets the message for its step (both may have been put during an outage)
-        self._latest: deque[bytes] = deque(maxlen=_ANSWER_DEPTH)
+        self._latest: deque[bytes] = deque(maxlen=ANSWER_DEPTH)
         self._queryable: Any = None
         self._meas_sub: Any = None
         self.measurement_invalid = 0  # measurement payloads that failed validation
@@ -421,10 +408,15 @@ class ZenohTransport:
         """The underlying session."""
         return self._session
 
+    @property
+    def timeout(self) -> float:
+        """How long a live but silent neighbour is waited for (lockstep), in seconds."""
+        return self._rules.timeout
+
     def alive(self) -> frozenset[int]:
         """Neighbours whose liveliness token is currently seen."""
         self._poll_liveliness()
-        return frozenset(self._alive)
+        return self._rules.alive()
 
     # -- start barrier ---------------------------------------------------------------------------
 
@@ -438,7 +430,8 @@ class ZenohTransport:
         end = time.monotonic() + timeout
         while True:
             self._poll_liveliness()
-            missing = [j for j in self._neighbours if j not in self._alive]
+            alive = self._rules.alive()
+            missing = [j for j in self._neighbours if j not in alive]
             matching = not self._neighbours or self._pub.matching_status.matching
             enough = len(missing) < len(self._neighbours) if any_neighbour else not missing
             if enough and matching:
@@ -526,10 +519,8 @@ class ZenohTransport:
         """Neighbours' step-``step`` predictions (lockstep, or realtime with a deadline)."""
         if self._closed:
             raise TransportError("collect on a closed transport")
-        self._step = step
-        self._lockstep = deadline is None
-        start = time.monotonic()
-        waiting = self._neighbours
+        rules = self._rules
+        rules.begin(step, time.monotonic(), deadline)
         while True:
             # liveliness first, then the queues: a message sent just before its sender's exit
             # is still taken
@@ -537,18 +528,10 @@ class ZenohTransport:
             self._take_answers()
             self._drain()
             now = time.monotonic()
-            pending = self._pending
-            waiting = [
-                j for j in waiting if step not in pending[j] and self._waits_for(j, start, now)
-            ]
-            if not waiting or (deadline is not None and now >= deadline):
+            decision = rules.tick(now, cut_off=self._cut_off())
+            self._send(decision.asks)
+            if decision.done:
                 break
-            for j in waiting:  # in-step neighbours are not asked: the ordinary path stays as it was
-                if (
-                    j not in self._in_step
-                    and now - max(start, self._asked.get(j, -math.inf)) >= self._ask_every
-                ):
-                    self._ask(j)
             wait = self._recheck
             if deadline is not None:
                 wait = min(wait, deadline - now)
@@ -557,32 +540,8 @@ class ZenohTransport:
             except queue.Empty:
                 continue
             if item is not None:
-                self._take(*item, answer=False)
-        inbox: Inbox = {}
-        for j in self._neighbours:
-            pending = self._pending[j]
-            values = pending.pop(step, None)
-            c = self._counters[j]
-            if values is None:
-                c.lost += 1
-                if deadline is None and j not in self._alive:
-                    self._leave_step(j)  # lost because j is gone (a live but silent j stays)
-            else:
-                c.received += 1
-                recovered = self._recovered[j]
-                if step in recovered:  # from j's answer: says nothing about the route from j
-                    c.recovered += 1
-                    recovered.discard(step)
-                    self._from_answers[j].append(step)  # its copy on the key is no duplicate
-                elif self._newest.get(j, step) <= step:  # j is not known to be further
-                    self._in_step.add(j)
-            inbox[j] = values
-            for s in [s for s in pending if s < step]:
-                del pending[s]
-            if recovered := self._recovered[j]:
-                recovered.intersection_update(pending)
-        self._step = step + 1
-        return inbox
+                rules.message(*item, time.monotonic())
+        return rules.end()
 
     def newest_steps(self, timeout: float = 2.0) -> dict[int, int]:
         """Ask every live neighbour for its newest predictions and wait for the whole answers;
@@ -599,11 +558,11 @@ class ZenohTransport:
         while True:
             self._poll_liveliness()
             now = time.monotonic()
+            alive, nb = self._rules.alive(), self._rules.nb
             live = [
                 j
                 for j in self._neighbours
-                if j in self._alive
-                or (j in present and self._vanished_at.get(j, -math.inf) < asked_at)
+                if j in alive or (j in present and nb[j].vanished_at < asked_at)
             ]
             missing = [j for j in live if j not in answered]
             if (live and not missing) or now >= end:
@@ -621,11 +580,10 @@ class ZenohTransport:
                 for reply in replies:  # until the query is complete (all replies, or timeout)
                     if reply.ok is None:
                         continue
-                    payload = reply.ok.payload.to_bytes()
-                    self._last_answer.setdefault(j, deque(maxlen=_ANSWER_DEPTH)).append(payload)
-                    self._take(j, payload, answer=True)
-                    if j in self._newest:
-                        answered[j] = self._newest[j]
+                    self._rules.answer(j, reply.ok.payload.to_bytes(), time.monotonic())
+                    newest = nb[j].newest
+                    if newest is not None:
+                        answered[j] = newest
             if missing and not any(j in answered for j in missing):
                 time.sleep(0.01)
 
@@ -641,7 +599,7 @@ class ZenohTransport:
                     j = keys.agent_of(str(reply.ok.key_expr), self._run)
                 except CodecError:
                     continue
-                if j in self._counters:
+                if j in self._rules.nb:
                     found.add(j)
         except zenoh.ZError:
             pass  # the session is closing
@@ -651,17 +609,11 @@ class ZenohTransport:
         """The next ``collect`` is for ``step`` (a rejoining agent that does not start at 0):
         messages are validated against it from now on, and the neighbours' answers to
         :meth:`newest_steps` are kept for their step if it is near."""
-        self._step = step
-        for pending in self._pending.values():
-            for s in [s for s in pending if s < step]:
-                del pending[s]
-        for j, payloads in self._last_answer.items():
-            for payload in payloads:
-                self._take(j, payload, answer=True)
+        self._rules.start_at(step)
 
     def counters(self) -> dict[int, LinkCounters]:
         """A snapshot of the per-neighbour counters."""
-        return {j: c.copy() for j, c in self._counters.items()}
+        return self._rules.counters()
 
     def drain_measurements(self, sink: Callable[[int, float], None]) -> int:
         """Pass every queued external measurement z_i(step) to ``sink(step, z)``; return how many.
@@ -710,119 +662,23 @@ class ZenohTransport:
 
     def _drain(self) -> None:
         """Take every queued prediction, in arrival order."""
-        inbox = self._inbox
+        inbox, rules = self._inbox, self._rules
         for _ in range(inbox.qsize()):  # one consumer: all of these are there
             item = inbox.get_nowait()
             if item is not None:
-                self._take(*item, answer=False)
+                rules.message(*item, time.monotonic())
 
-    def _take(self, j: int, payload: bytes, *, answer: bool) -> None:
-        """One payload from j: a sample of its prediction key, or its answer to our query."""
-        c = self._counters[j]
-        try:
-            msg = codec.decode_prediction(
-                payload, run=self._run_id, sender=j, step=self._step, window=2**62, n=self._n
-            )
-        except CodecError:
-            c.invalid += 1
-            return
-        if not answer:  # progress: an answer says where j is, not that j moves on
-            self._heard[j] = time.monotonic()
-        elif j in self._in_step and msg.step >= self._step + 2:
-            # neighbours in step are at most one step apart (each needs the other's message to
-            # move on): j, by its own account, has given up on us, so it is out of step
-            self._leave_step(j)
-        if msg.step > self._newest.get(j, -1):
-            self._newest[j] = msg.step
-        if self._final_step is not None and msg.step >= self._final_step:
-            self._finished.add(j)
-        pending = self._pending[j]
-        if abs(msg.step - self._step) > self._window:
-            # too far from this step to keep: from an in-step neighbour it cannot be one of its
-            # messages (invalid); from one out of step it still tells where j is
-            if j in self._in_step and not answer:
-                c.invalid += 1
-            elif msg.step < self._step and not answer:
-                c.late += 1
-        elif msg.step < self._step or msg.step in pending:
-            # an answer we asked for is no duplicate the network made, nor is the copy on the key
-            # of a message we already took from an answer
-            if not answer and not self._was_answered(j, msg.step):
-                c.late += 1
-        else:
-            pending[msg.step] = msg.values
-            if answer:
-                self._recovered[j].add(msg.step)
+    def _cut_off(self) -> bool:
+        """Whether this session has no router now (asked only with ``hold_when_cut_off``)."""
+        return self._hold and not self._session.info.routers_zid()
 
-    def _was_answered(self, j: int, step: int) -> bool:
-        """Whether j's step-``step`` message was already taken from an answer (then forget it)."""
-        if step in self._recovered[j] or step in self._from_answers[j]:
-            self._recovered[j].discard(step)
-            if step in self._from_answers[j]:
-                self._from_answers[j].remove(step)
-            return True
-        return False
+    def _send(self, asks: Iterable[Ask]) -> None:
+        for ask in asks:
+            self._ask(ask.j, ask.asked)
 
-    def _waits_for(self, j: int, start: float, now: float) -> bool:
-        """Whether collect still waits for j's current-step message (see "out of step")."""
-        if j in self._in_step:
-            return self._expected(j, now) and now < start + self.timeout
-        newest = self._newest.get(j)
-        if newest is not None and newest >= self._step:
-            # j is at or past this step: its message is not coming on its key.  If j is only just
-            # past it, the message may have been put while the route was down and j's answer
-            # (its last few payloads) holds it: ask once and wait for that answer, briefly
-            if newest - self._step >= _ANSWER_DEPTH:
-                return False
-            # The wait counts from when j was first seen past it, not from the start of the
-            # collect: that can have begun long before, during the outage that lost the message
-            since = self._past_at.get(j, -math.inf)
-            if since < start:
-                since = self._past_at[j] = now
-                self._ask(j)
-            # (asked again every ask_every by collect: right after a reconnection the first
-            # query can find no route to j's queryable yet).  Only an answer to a query asked
-            # since then can hold the message
-            answered = self._answered_at.get(j, -math.inf) >= since
-            return not answered and now < since + 5 * self._ask_every
-        return self._expected(j, now) and now < self._heard[j] + self.timeout
-
-    def _expected(self, j: int, now: float) -> bool:
-        """Whether j's message may still come: j is reachable, or (lockstep) j vanished less than
-        ``vanished_wait`` ago without having finished the run (see "A neighbour that vanished")."""
-        if self._reachable(j, now):
-            return True
-        gone = self._gone_since.get(j)
-        return (
-            self._lockstep
-            and gone is not None
-            and j not in self._finished
-            and now < gone + self._vanished_wait
-        )
-
-    def _reachable(self, j: int, now: float) -> bool:
-        """Whether j's message can still come: j is alive, or vanished less than the grace ago
-        (its token's disappearance can overtake its last messages), or this session is cut off
-        from its router (``hold_when_cut_off``)."""
-        if j in self._alive or now < self._gone_since.get(j, -math.inf) + self._grace:
-            return True
-        if not self._hold:
-            return False
-        if not self._session.info.routers_zid():
-            self._cut_off_at = now
-            return True
-        # just reconnected: the neighbours' tokens come back a moment after the router does
-        return now < self._cut_off_at + self._reconnect_grace
-
-    def _leave_step(self, j: int) -> None:
-        if j in self._in_step:
-            self._in_step.discard(j)
-            self._newest.pop(j, None)
-
-    def _ask(self, j: int) -> None:
+    def _ask(self, j: int, asked: float) -> None:
         """Ask j for its newest predictions; they arrive through ``_answers``, then, once the
         query is complete and if j replied, ``(j, None, asked)``."""
-        asked = self._asked[j] = time.monotonic()
         answers, inbox = self._answers, self._inbox
         replied = False
 
@@ -857,50 +713,29 @@ class ZenohTransport:
             pass  # the querier or this session went away
 
     def _take_answers(self) -> None:
-        answers = self._answers
+        answers, rules = self._answers, self._rules
         while answers:
             j, payload, asked = answers.popleft()
             if payload is None:  # j's whole answer to the query asked then is in
-                self._answered_at[j] = max(asked, self._answered_at.get(j, -math.inf))
-                continue
-            self._last_answer.setdefault(j, deque(maxlen=_ANSWER_DEPTH)).append(payload)
-            self._take(j, payload, answer=True)
+                rules.answer_complete(j, asked)
+            else:
+                rules.answer(j, payload, time.monotonic())
 
-    def _poll_liveliness(self) -> bool:
-        """Apply queued liveliness changes; True if any neighbour's state changed."""
-        changed = False
-        queue = self._live_queue
+    def _poll_liveliness(self) -> None:
+        """Apply queued liveliness changes."""
+        queue, rules = self._live_queue, self._rules
         while queue:
             sample = queue.popleft()
             try:
                 j = keys.agent_of(str(sample.key_expr), self._run)
             except CodecError:
                 continue
-            if j not in self._counters:
+            if j not in rules.nb:
                 continue
             if sample.kind == zenoh.SampleKind.PUT:
-                if j not in self._alive:
-                    changed = True
-                    if j in self._seen:  # back after being gone: out of step until it shows
-                        self._counters[j].back += 1
-                        self._finished.discard(j)
-                        self._in_step.discard(j)
-                        self._newest.pop(j, None)
-                        self._heard[j] = time.monotonic()
-                        self._ask(j)
-                self._alive.add(j)
-                self._seen.add(j)
-                self._gone_since.pop(j, None)
+                self._send(rules.token_back(j, time.monotonic()))
             else:
-                self._vanished_at[j] = time.monotonic()
-                if j in self._alive:
-                    changed = True
-                    self._gone_since[j] = time.monotonic()
-                    self._counters[j].gone += 1
-                    if self._hold and not self._session.info.routers_zid():
-                        self._cut_off_at = self._gone_since[j]
-                self._alive.discard(j)
-        return changed
+                rules.token_gone(j, time.monotonic(), cut_off=self._cut_off())
 
     # -- shutdown --------------------------------------------------------------------------------
 
