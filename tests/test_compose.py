@@ -271,34 +271,45 @@ else:
 """
 
 
-def test_two_sites_joined_by_the_router(project: Project, tmp_path: Path) -> None:
+def test_two_sites_joined_by_the_router(
+    project: Project,
+    runtime_image: str,  # noqa: F811
+    tmp_path: Path,
+) -> None:
     """deploy/compose.sites.yaml: site A (agents 0, 1) and site B (agents 2, 3, the monitor) on
     two bridge networks, the router on both.  A container of site A cannot open a TCP connection
     to one of site B (one of site B can, the control), and the run, every message between the
-    sites through the router, equals the simulator to 1e-9."""
+    sites through the router, equals the simulator to 1e-9.
+
+    The connections are probed between containers of the test's own on the two networks (a
+    listener on site B, a prober on either site), which live as long as the probe needs: the
+    agents' containers end with their run."""
     p, steps, seed = project, 1500, 9
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
     p.env["DAT_RUN_SET"] = json.dumps([f"run.steps={steps}", f"run.seed={seed}"])
     p.compose("up", "-d", "--no-build", "--pull", "never")
-    nets = p.inspect("router")["NetworkSettings"]["Networks"]
-    assert sorted(nets) == [f"{p.name}_site-a", f"{p.name}_site-b"]
-    ip_b = p.inspect("agent-2")["NetworkSettings"]["Networks"][f"{p.name}_site-b"]["IPAddress"]
-    listener = subprocess.Popen(
-        ["podman", "exec", p.container("agent-2"), "python3", "-m", "http.server", "8000"],
-        env=p.engine.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    site_a, site_b = f"{p.name}_site-a", f"{p.name}_site-b"
+    assert sorted(p.inspect("router")["NetworkSettings"]["Networks"]) == [site_a, site_b]
+    for service, site in [("agent-0", site_a), ("agent-1", site_a), ("agent-2", site_b),
+                          ("agent-3", site_b), ("monitor", site_b)]:  # fmt: skip
+        assert sorted(p.inspect(service)["NetworkSettings"]["Networks"]) == [site], service
+    listener = f"{p.name}-listener"
+    python = ["--entrypoint", "python3", runtime_image]
+    p.engine.podman("run", "-d", "--rm", "--name", listener, "--network", site_b, *python,
+                    "-m", "http.server", "8000")  # fmt: skip
     try:
+        nets = json.loads(p.engine.podman("inspect", "--format",
+                                          "{{json .NetworkSettings.Networks}}", listener).stdout)
+        ip_b = nets[site_b]["IPAddress"]
 
-        def probe(service: str) -> str:
-            res = p.engine.podman("exec", p.container(service), "python3", "-c", _PROBE, ip_b)
+        def probe(site: str) -> str:
+            res = p.engine.podman("run", "--rm", "--network", site, *python, "-c", _PROBE, ip_b)
             return res.stdout.strip()
 
-        wait_for(lambda: probe("agent-3") == "connected", 60, "site B's control connection")
-        assert probe("agent-0").startswith("no connection")
-        assert probe("agent-1").startswith("no connection")
+        wait_for(lambda: probe(site_b) == "connected", 60, "site B's control connection")
+        assert probe(site_a).startswith("no connection")
     finally:
-        listener.terminate()
-        listener.wait(timeout=30)
+        p.engine.podman("rm", "--force", "--time", "0", listener, check=False)
     agents = [s for s in SERVICES if s.startswith("agent")]
     wait_for(lambda: all(_exited(p, s) for s in [*agents, "monitor"]), 900, "the run's end", 2.0)
     for s in [*agents, "monitor"]:
