@@ -264,8 +264,13 @@ class Monitor:
     def _collect(self, signals: NotedSignals) -> None:
         asm = self.asm
         # the idle clock starts once an agent is there (agents may be started by hand, later);
-        # until then the monitor waits ready_timeout_s as well
-        self._last_data = time.monotonic() + (0.0 if self.seen else self.rt.ready_timeout_s)
+        # until then the monitor waits ready_timeout_s as well; and no telemetry can come before
+        # a realtime run's common start time, so it never starts before that
+        now = time.monotonic()
+        not_before = now
+        if self.rt.clock == "realtime" and self.rt.start_at is not None:
+            not_before = max(now, now + self.rt.start_at - time.time())
+        self._last_data = max(not_before, now + (0.0 if self.seen else self.rt.ready_timeout_s))
         last_report = 0.0
         idle = False
         while not asm.done() and signals.name is None:
@@ -275,7 +280,7 @@ class Monitor:
             self._poll_alive()
             now = time.monotonic()
             if got or (first and self.seen):
-                self._last_data = now
+                self._last_data = max(now, not_before)
             elif self._over(now):
                 break
             self.acks.send(now)
