@@ -28,6 +28,7 @@ __all__ = [
     "DEFAULT_CONFIG_NAME",
     "Config",
     "apply_overrides",
+    "set_dotted",
     "load",
     "load_default",
     "resolve",
@@ -421,15 +422,21 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         key = key.strip()
         if not sep or not key:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
-        node = data
-        parts = key.split(".")
-        for part in parts[:-1]:
-            child = node.setdefault(part, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"--set {key}: {part} is not a table")
-            node = child
-        node[parts[-1]] = _parse_value(value.strip())
+        set_dotted(data, key, _parse_value(value.strip()), option="--set")
     return data
+
+
+def set_dotted(data: dict[str, Any], key: str, value: Any, *, option: str) -> None:
+    """Set ``dotted.key`` of a raw config dict to ``value``, making the tables on the way; a key
+    through a value that is not a table is refused, naming ``option`` (``--set``, ``--grid``)."""
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{option} {key}: {part} is not a table")
+        node = child
+    node[parts[-1]] = value
 
 
 def _deepcopy(data: Any) -> Any:

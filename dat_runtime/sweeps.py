@@ -118,17 +118,6 @@ def parse_grid(items: Sequence[str]) -> dict[str, list[Any]]:
     return grid
 
 
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
-    node = data
-    parts = key.split(".")
-    for part in parts[:-1]:
-        child = node.setdefault(part, {})
-        if not isinstance(child, dict):
-            raise ConfigError(f"--grid {key}: {part} is not a table")
-        node = child
-    node[parts[-1]] = value
-
-
 # ------------------------------------------------------------------------------- the points
 @dataclass(frozen=True)
 class Point:
@@ -221,7 +210,7 @@ def plan(
     for key, values in grid.items():  # each value on its own, so the error names it
         for value in values:
             data = cfg_mod.apply_overrides(base, [])
-            _set_dotted(data, key, value)
+            cfg_mod.set_dotted(data, key, value, option="--grid")
             try:
                 cfg_mod.from_dict(data)
             except ConfigError as err:
@@ -235,7 +224,7 @@ def plan(
         values = dict(zip(keys, combo, strict=True))
         data = cfg_mod.apply_overrides(base, [])
         for k, v in values.items():
-            _set_dotted(data, k, v)
+            cfg_mod.set_dotted(data, k, v, option="--grid")
         where = ", ".join(f"{k}={_show(v)}" for k, v in values.items())
         try:
             cfg = cfg_mod.from_dict(data)
