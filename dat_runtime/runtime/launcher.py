@@ -21,7 +21,11 @@ from the agents' telemetry caches (:class:`~.supervision.MonitorSupervisor`).  T
 wait for it.
 
 On Ctrl-C, a child's failure or a time-out every child is stopped (SIGTERM, then SIGKILL), so
-nothing is left running.
+nothing is left running, within :func:`~.children.stop_bound` of the grace.  While children run,
+SIGTERM, SIGINT and SIGHUP are only noted, and the launcher's loops raise
+:class:`~dat_runtime.runtime.signals.Stopped` between their calls: a signal handler that raises
+inside a :class:`subprocess.Popen` method leaves that Popen unable ever to reap its process
+(:mod:`~dat_runtime.runtime.children`).
 
 Supervision (``restart``, like dora's ``restart_policy``): with ``"on-failure"`` an agent process
 that ends with a non-zero status (killed, crashed) while other agents still run is started again,
@@ -41,7 +45,10 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,8 +56,10 @@ from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.runtime import protocol
-from dat_runtime.runtime.children import Child, spawn, stop_all, wait_ready
+from dat_runtime.runtime.children import Child, spawn, stop_all, stop_bound, wait_ready
+from dat_runtime.runtime.signals import NotedSignals, Stopped
 from dat_runtime.runtime.supervision import (
+    CLOSE_WAIT_S,
     History,
     MonitorSupervisor,
     add_to_summary,
@@ -60,7 +69,24 @@ from dat_runtime.runtime.supervision import (
 from dat_runtime.settings import is_settings_variable
 from dat_runtime.testing import free_tcp_ports, loopback
 
-__all__ = ["RESTART_POLICIES", "Launch", "check_policy", "launch"]
+__all__ = [
+    "RESTART_POLICIES",
+    "STOP_GRACE_S",
+    "Launch",
+    "check_policy",
+    "launch",
+    "signals_noted",
+    "stop_path_bound",
+]
+
+STOP_GRACE_S = 5.0
+"""The children's grace between SIGTERM and SIGKILL when the run stops (:func:`.stop_all`)."""
+
+
+def stop_path_bound() -> float:
+    """The longest the launcher's stop path takes once it begins: the monitor supervisor's close,
+    then :func:`.stop_all` with :data:`STOP_GRACE_S`."""
+    return CLOSE_WAIT_S + stop_bound(STOP_GRACE_S)
 
 
 @dataclass
@@ -84,6 +110,27 @@ def check_policy(restart: str, max_restarts: int) -> None:
         raise ConfigError(f"--max-restarts {max_restarts}: must be >= 0")
 
 
+def _no_check() -> None:
+    pass
+
+
+@contextmanager
+def signals_noted() -> Iterator[Callable[[], None]]:
+    """Inside, SIGTERM, SIGINT and SIGHUP are only noted; yields a ``check()`` that raises
+    :class:`Stopped` once one was.  Off the main thread (where Python runs no signal handler)
+    the check never raises."""
+    if threading.current_thread() is not threading.main_thread():
+        yield _no_check
+        return
+    with NotedSignals() as noted:
+
+        def check() -> None:
+            if noted.name is not None:
+                raise Stopped(noted.name)
+
+        yield check
+
+
 def launch(
     cfg: cfg_mod.Config,
     params: Params,
@@ -105,7 +152,41 @@ def launch(
     of its router (no direct links) with its own config and certificate, and ``connect``
     replaces the router endpoints the configs name.
     ``restart``, ``max_restarts``: the supervision policy (module docstring).
+
+    Raises :class:`Stopped` on SIGTERM, SIGINT or SIGHUP, once every child is stopped.
     """
+    with signals_noted() as check:
+        return _launch(
+            cfg,
+            params,
+            out,
+            check,
+            all_stages=all_stages,
+            connect=connect,
+            rerun=rerun,
+            extra_env=extra_env,
+            security_dir=security_dir,
+            monitor_restarts=monitor_restarts,
+            restart=restart,
+            max_restarts=max_restarts,
+        )
+
+
+def _launch(
+    cfg: cfg_mod.Config,
+    params: Params,
+    out: Path,
+    check: Callable[[], None],
+    *,
+    all_stages: bool,
+    connect: list[str] | None,
+    rerun: str,
+    extra_env: dict[str, str] | None,
+    security_dir: Path | None,
+    monitor_restarts: int,
+    restart: str,
+    max_restarts: int,
+) -> Launch:
     check_policy(restart, max_restarts)
     if restart == "on-failure" and cfg.runtime.restart_wait_s is None:
         # a lockstep agent holds while a neighbour that died is restarted (config.RuntimeConfig)
@@ -151,7 +232,7 @@ def launch(
             monitor_args += ["--rerun", rerun]
         monitor = spawn("monitor", monitor_args, env)
         children.append(monitor)
-        wait_ready([monitor], ready_timeout)
+        wait_ready([monitor], ready_timeout, check)
         agent_args = {}
         for i in range(n_agents):
             args = ["agent", str(run_cfg), "--id", str(i)]
@@ -166,7 +247,7 @@ def launch(
             agent_args[i] = args
         agents = {i: spawn(f"agent {i}", [*agent_args[i], "--wait-go"], env) for i in agent_args}
         children.extend(agents.values())
-        wait_ready(list(agents.values()), ready_timeout)
+        wait_ready(list(agents.values()), ready_timeout, check)
         # a restarted monitor resumes from its journal and also dials every agent
         resume_args = [a if a != "--overwrite" else "--resume" for a in monitor_args]
         if layout is None:
@@ -193,10 +274,11 @@ def launch(
             restart=restart,
             max_restarts=max_restarts,
             limit=limit,
+            check=check,
         )
         failed = [f"agent {i}" for i, c in codes.items() if c != 0]
         try:
-            monitor_code = supervisor.wait(timeout=60 + rt.timeout_s + rt.monitor_outage_s)
+            monitor_code = supervisor.wait(60 + rt.timeout_s + rt.monitor_outage_s, check)
         except subprocess.TimeoutExpired:
             raise TransportError("the monitor did not finish after the agents") from None
         if monitor_code != 0:
@@ -216,4 +298,4 @@ def launch(
     finally:
         if supervisor is not None:
             supervisor.close()
-        stop_all(children)
+        stop_all(children, STOP_GRACE_S)

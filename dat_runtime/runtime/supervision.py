@@ -19,7 +19,22 @@ from pathlib import Path
 from dat_runtime.errors import TransportError
 from dat_runtime.runtime.children import Child
 
-__all__ = ["History", "MonitorSupervisor", "add_to_summary", "fault_summary", "supervise_agents"]
+__all__ = [
+    "CLOSE_WAIT_S",
+    "History",
+    "MonitorSupervisor",
+    "add_to_summary",
+    "fault_summary",
+    "supervise_agents",
+]
+
+
+CLOSE_WAIT_S = 5.0
+"""How long :meth:`MonitorSupervisor.close` waits for its thread (a restart under way)."""
+
+
+def _no_check() -> None:
+    pass
 
 
 class MonitorSupervisor:
@@ -59,11 +74,12 @@ class MonitorSupervisor:
                 self.child = self._respawn()
                 self._children.append(self.child)
 
-    def wait(self, timeout: float) -> int:
+    def wait(self, timeout: float, check: Callable[[], None] = _no_check) -> int:
         """The exit status of the last monitor, once no restart follows; TimeoutExpired after
-        ``timeout`` seconds."""
+        ``timeout`` seconds.  ``check()`` is called between polls (it raises to stop waiting)."""
         end = time.monotonic() + timeout
         while True:
+            check()
             with self._lock:
                 code = self.child.proc.poll()
                 if code is not None and not self._restart_needed():
@@ -73,9 +89,10 @@ class MonitorSupervisor:
             time.sleep(0.05)
 
     def close(self) -> None:
+        """No restart from now on; returns within :data:`CLOSE_WAIT_S`."""
         with self._lock:
             self._closed.set()
-        self._thread.join(5)
+        self._thread.join(CLOSE_WAIT_S)
 
 
 @dataclass
@@ -95,11 +112,14 @@ def supervise_agents(
     restart: str,
     max_restarts: int,
     limit: float,
+    check: Callable[[], None] = _no_check,
 ) -> dict[int, int]:
-    """Wait for every agent to end, restarting failed ones per the policy; {agent: last status}."""
+    """Wait for every agent to end, restarting failed ones per the policy; {agent: last status}.
+    ``check()`` is called once a round (it raises to stop waiting)."""
     end = time.monotonic() + limit
     codes: dict[int, int] = {}
     while len(codes) < len(agents):
+        check()
         for i, child in list(agents.items()):
             if i in codes or (rc := child.proc.poll()) is None:
                 continue
@@ -132,6 +152,8 @@ def fault_summary(
     history: dict[int, History],
     agents: dict[int, Child],
 ) -> dict:
+    for i in history:  # every agent has ended: its RESULT line is read once its stdout ends
+        agents[i].drain(5.0)
     results = {i: agents[i].result() or {} for i in history}
     per_agent = []
     for i in sorted(history):
