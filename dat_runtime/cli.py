@@ -179,10 +179,15 @@ def _root(
     pass
 
 
-def _load(path: Path | None, sets: list[str] | None, extra: dict[str, Any]) -> config.Config:
+def _load(
+    path: Path | None,
+    sets: list[str] | None,
+    extra: dict[str, Any],
+    plan: Path | None = None,
+) -> config.Config:
     overrides = list(sets or [])
     overrides += [f"{k}={v}" for k, v in extra.items() if v is not None]
-    return config.load(path, overrides)
+    return config.load(path, overrides, plan)
 
 
 def _allow(flag: bool) -> str | None:
@@ -597,6 +602,21 @@ def run(
         ),
     ] = "never",
     max_restarts: Annotated[int, typer.Option(help="Restarts allowed per agent.")] = 3,
+    faults: Annotated[
+        Path | None,
+        typer.Option(
+            "--faults",
+            help="Fault plan to carry out: a TOML file of [[faults]] tables (and any config "
+            "sections it needs), laid over the config (docs/faults.md).",
+            show_default=False,
+        ),
+    ] = None,
+    router: Annotated[
+        bool,
+        typer.Option(
+            "--router", help="Start a router too; every process is its client (no direct links)."
+        ),
+    ] = False,
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
@@ -611,6 +631,7 @@ def run(
             "runtime.period_ms": period_ms,
             "algorithm.allow_inadmissible": _allow(allow_inadmissible),
         },
+        faults,
     )
     try:
         run_app.run(
@@ -625,6 +646,7 @@ def run(
             restart=restart,
             max_restarts=max_restarts,
             report=_Terminal(),
+            router=router,
         )
     except Stopped as why:
         say(f"stopped ({why}); every agent and the monitor were shut down", err=True)

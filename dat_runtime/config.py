@@ -27,7 +27,11 @@ from dat_runtime.errors import ConfigError
 __all__ = [
     "DEFAULT_CONFIG_NAME",
     "Config",
+    "FaultConfig",
+    "check_faults",
     "apply_overrides",
+    "overlay",
+    "read_plan",
     "set_dotted",
     "load",
     "load_default",
@@ -275,6 +279,64 @@ class SimulateConfig(_Model):
     engine: Literal["auto", "numba", "numpy"] = "auto"
 
 
+# ------------------------------------------------------------------------------------- faults
+class _Fault(_Model):
+    """When a fault of the plan is carried out: at a step of the run or at a time (seconds after
+    the run's common start), exactly one of the two."""
+
+    at_step: int | None = Field(None, ge=0)
+    at_s: float | None = Field(None, ge=0)
+
+    @model_validator(mode="after")
+    def _one_time(self) -> _Fault:
+        if (self.at_step is None) == (self.at_s is None):
+            raise ValueError("give at_step or at_s (exactly one)")
+        return self
+
+
+class KillAgent(_Fault):
+    """SIGKILL agent ``agent``'s process (a supervisor restarts it: ``run --restart``)."""
+
+    kind: Literal["kill-agent"]
+    agent: int = Field(ge=0)
+
+
+class StopAgent(_Fault):
+    """SIGSTOP agent ``agent``'s process, SIGCONT it ``for_s`` seconds later."""
+
+    kind: Literal["stop-agent"]
+    agent: int = Field(ge=0)
+    for_s: float = Field(gt=0)
+
+
+class KillMonitor(_Fault):
+    """SIGKILL the monitor (the launcher starts it again with ``--resume``)."""
+
+    kind: Literal["kill-monitor"]
+
+
+class RestartRouter(_Fault):
+    """SIGKILL the run's router and start it again on the same port ``down_s`` seconds later."""
+
+    kind: Literal["restart-router"]
+    down_s: float = Field(0.0, ge=0)
+
+
+class CutAgent(_Fault):
+    """Cut agent ``agent`` off the network for ``for_s`` seconds (needs a run whose agents are
+    in network namespaces or containers of their own)."""
+
+    kind: Literal["cut-agent"]
+    agent: int = Field(ge=0)
+    for_s: float = Field(gt=0)
+
+
+FaultConfig = Annotated[
+    KillAgent | StopAgent | KillMonitor | RestartRouter | CutAgent,
+    Field(discriminator="kind"),
+]
+
+
 class Config(_Model):
     graph: GraphConfig = PathGraph(kind="path", agents=4)
     network: NetworkConfig = NetworkConfig()
@@ -284,6 +346,27 @@ class Config(_Model):
     run: RunConfig = RunConfig()
     simulate: SimulateConfig = SimulateConfig()
     runtime: RuntimeConfig = RuntimeConfig()
+    faults: list[FaultConfig] = []
+    """The fault plan ``run`` carries out (docs/faults.md)."""
+
+    @model_validator(mode="after")
+    def _faults_in_the_run(self) -> Config:
+        # ConfigError, not ValueError: pydantic passes it on as it is, its message names the field
+        last = self.run.steps - 1
+        for i, f in enumerate(self.faults):
+            if f.at_step is not None and f.at_step > last:
+                raise ConfigError(
+                    f"faults[{i}].at_step: {f.at_step} is past the run's last step {last} "
+                    f"(run.steps = {self.run.steps})"
+                )
+            if f.at_s is not None and self.runtime.clock == "realtime":
+                length = self.run.steps * self.runtime.period_ms / 1000.0
+                if f.at_s >= length:
+                    raise ConfigError(
+                        f"faults[{i}].at_s: {f.at_s:g} s is past the end of the run "
+                        f"({self.run.steps} steps of {self.runtime.period_ms:g} ms = {length:g} s)"
+                    )
+        return self
 
 
 # ------------------------------------------------------------------------------------- loading
@@ -318,7 +401,7 @@ def _format_error(err: ValidationError) -> str:
             parts.append(f".{p}")
         prev = p
     loc = "".join(parts).lstrip(".") or "config"
-    msg = first["msg"]
+    msg = first["msg"].removeprefix("Value error, ")
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
     return f"{loc}: {msg}"
@@ -447,10 +530,49 @@ def _deepcopy(data: Any) -> Any:
     return data
 
 
-def load(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Load ``path`` (or the embedded paper example) and apply ``--set`` overrides."""
+def load(
+    path: str | Path | None = None,
+    overrides: list[str] | None = None,
+    plan: str | Path | None = None,
+) -> Config:
+    """Load ``path`` (or the embedded paper example), lay the fault plan file ``plan`` over it
+    (:func:`read_plan`) and apply ``--set`` overrides."""
     data = default_dict() if path is None else read_toml(path)
+    if plan is not None:
+        data = overlay(data, read_plan(plan))
     return from_dict(apply_overrides(data, overrides or []))
+
+
+def read_plan(path: str | Path) -> dict[str, Any]:
+    """A fault plan file (``run --faults``): its ``[[faults]]`` tables, and any other section
+    of a config the plan needs (``[run]``, ``[runtime]``: laid over the config)."""
+    data = read_toml(path)
+    if not isinstance(data.get("faults"), list) or not data["faults"]:
+        raise ConfigError(f"{path}: a fault plan needs at least one [[faults]] table")
+    return data
+
+
+def overlay(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``top`` laid over it: tables merged key by key, any other value (a list of
+    tables too) replaced."""
+    merged = _deepcopy(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = overlay(merged[key], value)
+        else:
+            merged[key] = _deepcopy(value)
+    return merged
+
+
+def check_faults(cfg: Config, n_agents: int) -> None:
+    """ConfigError unless every fault of the plan names an agent of the graph (0..N-1)."""
+    for i, f in enumerate(cfg.faults):
+        agent = getattr(f, "agent", None)
+        if agent is not None and agent >= n_agents:
+            raise ConfigError(
+                f"faults[{i}].agent: {agent} is not an agent of the graph "
+                f"(agents 0..{n_agents - 1})"
+            )
 
 
 # ----------------------------------------------------------------------------------- resolving
@@ -535,6 +657,7 @@ def _burst(b: BurstConfig) -> tuple[float, float, float, float]:
 def resolve(cfg: Config, *, allow_inadmissible: bool = False) -> Params:
     """Validate the whole configuration against itself and build the core's Params."""
     n, edges = build_edges(cfg.graph)
+    check_faults(cfg, n)
     net, alg, ref, ini = cfg.network, cfg.algorithm, cfg.reference, cfg.init
     if isinstance(net.drop_prob, list):
         if len(net.drop_prob) != len(edges):

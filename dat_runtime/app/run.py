@@ -8,7 +8,8 @@ from dat_runtime import config, results
 from dat_runtime.app.report import Report, Summary, default_out, read_summary
 from dat_runtime.core.params import Params
 from dat_runtime.dashboard.sink import parse_target
-from dat_runtime.runtime.launcher import check_policy, launch
+from dat_runtime.runtime.fault_plan import check_plan
+from dat_runtime.runtime.launcher import MONITOR_RESTARTS, check_policy, launch
 from dat_runtime.runtime.signals import on_signals
 from dat_runtime.transport.zenoh_transport import make_config
 
@@ -28,17 +29,26 @@ def run(
     restart: str,
     max_restarts: int,
     report: Report,
+    router: bool = False,
 ) -> Summary:
-    """Start N agent processes and the monitor, run ``cfg``, stop them and report the summary
-    the monitor wrote into ``out``.
+    """Start N agent processes and the monitor (and with ``router`` a router), run ``cfg`` and
+    its fault plan, stop them and report the summary the monitor wrote into ``out``.
 
     Raises :class:`dat_runtime.runtime.signals.Stopped` on SIGTERM or SIGINT, once every process
     it started has been shut down.
     """
     on_signals()
-    # a bad --rerun, --restart or --connect is refused before anything starts
+    # a bad --rerun, --restart, --connect or fault plan is refused before anything starts
     parse_target(rerun)
     check_policy(restart, max_restarts)
+    check_plan(
+        cfg,
+        restart=restart,
+        max_restarts=max_restarts,
+        monitor_restarts=MONITOR_RESTARTS,
+        router=router,
+        security=security_dir is not None,
+    )
     make_config(connect=connect or ())
     out = out or default_out("run")
     results.prepare_dir(out, overwrite)
@@ -52,6 +62,7 @@ def run(
         security_dir=security_dir,
         restart=restart,
         max_restarts=max_restarts,
+        router=router,
     )
     summary = read_summary(
         out,

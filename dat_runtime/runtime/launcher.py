@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -56,12 +58,28 @@ from dat_runtime import config as cfg_mod
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.runtime import protocol
-from dat_runtime.runtime.children import Child, spawn, stop_all, stop_bound, wait_ready
+from dat_runtime.runtime.children import (
+    KILL_WAIT_S,
+    Child,
+    spawn,
+    stop_all,
+    stop_bound,
+    wait_ready,
+)
+from dat_runtime.runtime.fault_plan import (
+    HEARTBEAT_S,
+    Injector,
+    Progress,
+    Targets,
+    check_plan,
+    heartbeat_path,
+)
 from dat_runtime.runtime.signals import NotedSignals, Stopped
 from dat_runtime.runtime.supervision import (
     CLOSE_WAIT_S,
     History,
     MonitorSupervisor,
+    PlanRun,
     add_to_summary,
     fault_summary,
     supervise_agents,
@@ -70,6 +88,7 @@ from dat_runtime.settings import is_settings_variable
 from dat_runtime.testing import free_tcp_ports, loopback
 
 __all__ = [
+    "MONITOR_RESTARTS",
     "RESTART_POLICIES",
     "STOP_GRACE_S",
     "Launch",
@@ -100,6 +119,9 @@ class Launch:
 
 
 RESTART_POLICIES = ("never", "on-failure")
+
+MONITOR_RESTARTS = 3
+"""How many times a monitor that fails is started again (with ``--resume``)."""
 
 
 def check_policy(restart: str, max_restarts: int) -> None:
@@ -141,9 +163,10 @@ def launch(
     rerun: str = "off",
     extra_env: dict[str, str] | None = None,
     security_dir: Path | None = None,
-    monitor_restarts: int = 3,
+    monitor_restarts: int = MONITOR_RESTARTS,
     restart: str = "never",
     max_restarts: int = 3,
+    router: bool = False,
 ) -> Launch:
     """Run the whole thing; returns when the monitor has written the results.
 
@@ -152,6 +175,8 @@ def launch(
     of its router (no direct links) with its own config and certificate, and ``connect``
     replaces the router endpoints the configs name.
     ``restart``, ``max_restarts``: the supervision policy (module docstring).
+    ``router``: start a router too and make every process its client (no direct links), which
+    a fault plan may restart.  ``cfg.faults``: the fault plan carried out (docs/faults.md).
 
     Raises :class:`Stopped` on SIGTERM, SIGINT or SIGHUP, once every child is stopped.
     """
@@ -169,6 +194,7 @@ def launch(
             monitor_restarts=monitor_restarts,
             restart=restart,
             max_restarts=max_restarts,
+            router=router,
         )
 
 
@@ -186,8 +212,17 @@ def _launch(
     monitor_restarts: int,
     restart: str,
     max_restarts: int,
+    router: bool,
 ) -> Launch:
     check_policy(restart, max_restarts)
+    check_plan(
+        cfg,
+        restart=restart,
+        max_restarts=max_restarts,
+        monitor_restarts=monitor_restarts,
+        router=router,
+        security=security_dir is not None,
+    )
     if restart == "on-failure" and cfg.runtime.restart_wait_s is None:
         # a lockstep agent holds while a neighbour that died is restarted (config.RuntimeConfig)
         runtime = cfg.runtime.model_copy(update={"restart_wait_s": cfg.runtime.timeout_s})
@@ -202,9 +237,12 @@ def _launch(
 
         layout = Layout(Path(security_dir).resolve())
         layout.check(n_agents)
-    ports = free_tcp_ports(n_agents + 1)
+    ports = free_tcp_ports(n_agents + 2)
     monitor_ep = loopback(ports[0])
-    agent_ep = [loopback(p) for p in ports[1:]]
+    agent_ep = [loopback(p) for p in ports[1:-1]]
+    router_args = ["router", "--listen", loopback(ports[-1]), "--announce"]
+    # through the run's own router: every process is its client
+    client = ["--zenoh-mode", "client", "--connect", loopback(ports[-1])] if router else []
     # the children get their settings from here, not from this process's DAT_* / ZENOH_CONFIG
     env = {k: v for k, v in os.environ.items() if not is_settings_variable(k)}
     env.update(extra_env or {})
@@ -212,11 +250,20 @@ def _launch(
 
     children: list[Child] = []
     supervisor: MonitorSupervisor | None = None
+    injector: Injector | None = None
+    beats = Path(tempfile.mkdtemp(prefix="dat-run-heartbeats-")) if cfg.faults else None
     t0 = time.monotonic()
     try:
         extra = [arg for ep in connect or () for arg in ("--connect", ep)]
+        routers = []
+        if router:
+            routers.append(spawn("router", router_args, env))
+            children.append(routers[-1])
+            wait_ready(routers, ready_timeout, check)
         monitor_args = ["monitor", str(run_cfg), "--out", str(out)]
-        if layout is None:
+        if router:
+            monitor_args += client
+        elif layout is None:
             monitor_args += ["--listen", monitor_ep]
         else:
             monitor_args += [
@@ -237,7 +284,12 @@ def _launch(
         for i in range(n_agents):
             args = ["agent", str(run_cfg), "--id", str(i)]
             args += ["--announce", "--expect-monitor", *extra]
-            if layout is not None:
+            if beats is not None:
+                args += ["--heartbeat", str(heartbeat_path(beats, i))]
+                args += ["--heartbeat-s", str(HEARTBEAT_S)]
+            if router:
+                args += client
+            elif layout is not None:
                 args += ["--zenoh-config", str(layout.agent_config(i)), "--zenoh-mode", "client"]
             else:
                 args += ["--listen", agent_ep[i]]
@@ -250,7 +302,7 @@ def _launch(
         wait_ready(list(agents.values()), ready_timeout, check)
         # a restarted monitor resumes from its journal and also dials every agent
         resume_args = [a if a != "--overwrite" else "--resume" for a in monitor_args]
-        if layout is None:
+        if layout is None and not router:
             resume_args += [arg for ep in agent_ep for arg in ("--connect", ep)]
         supervisor = MonitorSupervisor(
             monitor, lambda: spawn("monitor", resume_args, env), children, monitor_restarts
@@ -259,9 +311,30 @@ def _launch(
         for a in agents.values():
             assert a.proc.stdin is not None
             protocol.send_go(a.proc.stdin, epoch)
+        rt = cfg.runtime
+        if beats is not None:
+
+            def restart_router(down_s: float) -> None:
+                # on the injector's thread: SIGKILL, down_s later the same port again
+                routers[-1].proc.kill()
+                routers[-1].proc.wait(KILL_WAIT_S)
+                time.sleep(down_s)
+                routers.append(spawn("router", router_args, env))
+                children.append(routers[-1])
+                wait_ready(routers[-1:], ready_timeout)
+
+            targets = Targets(agents, lambda: supervisor.child, restart_router if router else None)
+            progress = Progress(beats, n_agents)
+            injector = Injector(
+                list(cfg.faults),
+                targets,
+                progress,
+                epoch=epoch,
+                clock=rt.clock,
+                period_s=rt.period_ms / 1000.0,
+            )
         # a lockstep run takes at most steps × timeout when every message is late; a realtime one
         # steps × period; beyond that something hangs
-        rt = cfg.runtime
         per_step = rt.timeout_s if rt.clock == "lockstep" else rt.period_ms / 1000.0
         limit = 120.0 + cfg.run.steps * per_step + rt.monitor_outage_s
         rejoin = ["--rejoin", "--set", f"runtime.start_at={epoch!r}"]
@@ -276,6 +349,14 @@ def _launch(
             limit=limit,
             check=check,
         )
+        plan = None
+        if injector is not None:
+            records = injector.close()
+            not_injected = [
+                {"fault": k, "kind": cfg.faults[k].kind, "reason": "the run ended before it"}
+                for k in injector.pending
+            ]
+            plan = PlanRun(records, not_injected, injector.progress, params, out)
         failed = [f"agent {i}" for i, c in codes.items() if c != 0]
         try:
             monitor_code = supervisor.wait(60 + rt.timeout_s + rt.monitor_outage_s, check)
@@ -283,7 +364,7 @@ def _launch(
             raise TransportError("the monitor did not finish after the agents") from None
         if monitor_code != 0:
             raise TransportError(f"the monitor exited with status {monitor_code}")
-        faults = fault_summary(restart, max_restarts, codes, history, agents)
+        faults = fault_summary(restart, max_restarts, codes, history, agents, plan=plan)
         add_to_summary(out, faults)
         returncodes = {f"agent {i}": c for i, c in codes.items()} | {"monitor": monitor_code}
         if failed:
@@ -296,6 +377,10 @@ def _launch(
             out, n_agents - len(failed), returncodes, elapsed, supervisor.restarts, faults
         )
     finally:
+        if injector is not None:
+            injector.close()
         if supervisor is not None:
             supervisor.close()
         stop_all(children, STOP_GRACE_S)
+        if beats is not None:
+            shutil.rmtree(beats, ignore_errors=True)

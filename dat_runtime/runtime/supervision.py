@@ -15,7 +15,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
+from dat_runtime.core import theory
+from dat_runtime.core.params import Params
 from dat_runtime.errors import TransportError
 from dat_runtime.runtime.children import Child
 
@@ -23,6 +29,8 @@ __all__ = [
     "CLOSE_WAIT_S",
     "History",
     "MonitorSupervisor",
+    "PlanRun",
+    "TrackingErrors",
     "add_to_summary",
     "fault_summary",
     "supervise_agents",
@@ -151,39 +159,157 @@ def fault_summary(
     codes: dict[int, int],
     history: dict[int, History],
     agents: dict[int, Child],
+    *,
+    plan: PlanRun | None = None,
 ) -> dict:
+    """The ``faults`` section of ``summary.json``: per agent its failures, restarts and rejoin
+    and how its neighbours saw it; with a fault plan (``plan``), ``injected``: each fault carried
+    out and what was observed of it, and ``not_injected``: the plan's faults the run ended
+    before (docs/faults.md)."""
     for i in history:  # every agent has ended: its RESULT line is read once its stdout ends
         agents[i].drain(5.0)
     results = {i: agents[i].result() or {} for i in history}
+    errors = plan.errors() if plan is not None else None
     per_agent = []
     for i in sorted(history):
         h = history[i]
         # how the neighbours' transports saw agent i (those that finished and reported)
         seen = [r["links"][str(i)] for r in results.values() if str(i) in r.get("links", {})]
-        per_agent.append(
-            {
-                "agent": i,
-                "failures": len(h.exits),
-                "exit_statuses": h.exits,
-                "restarts": h.restarts,
-                "rejoined_at": results[i].get("start") if h.restarts else None,
-                "finished": codes[i] == 0,
-                "steps_run_by_last_process": results[i].get("steps"),
-                **{
-                    f"neighbours_saw_{k}": sum(c[k] for c in seen)
-                    for k in ("gone", "back", "recovered", "lost")
-                },
-            }
-        )
+        rejoined = results[i].get("start") if h.restarts else None
+        entry = {
+            "agent": i,
+            "failures": len(h.exits),
+            "exit_statuses": h.exits,
+            "restarts": h.restarts,
+            "rejoined_at": rejoined,
+            "finished": codes[i] == 0,
+            "steps_run_by_last_process": results[i].get("steps"),
+            **{
+                f"neighbours_saw_{k}": sum(c[k] for c in seen)
+                for k in ("gone", "back", "recovered", "lost")
+            },
+        }
+        if errors is not None and rejoined is not None:
+            entry |= errors.after(rejoined, [i], "rejoin")
+        per_agent.append(entry)
     seen = sum(a["failures"] for a in per_agent)
     survived = sum(a["failures"] for a in per_agent if a["finished"])
-    return {
+    summary: dict = {
         "restart_policy": restart,
         "max_restarts": max_restarts,
         "agent_failures": seen,
         "agent_failures_survived": survived,
         "per_agent": per_agent,
     }
+    if plan is not None:
+        observe = plan.observe
+        summary["injected"] = [observe(rec, per_agent, results, errors) for rec in plan.records]
+        summary["not_injected"] = plan.not_injected
+    return summary
+
+
+UNDER_BOUND_WINDOW = 50
+"""Steps over which a tracking error is averaged before it is compared with the bound."""
+
+
+@dataclass
+class TrackingErrors:
+    """Each agent's tracking error |x_i^n(k) − r̄(k)| over the trace (NaN where it has no
+    record) and the bound of theor:conv it is compared with."""
+
+    error: NDArray[np.float64]  # (steps, agents)
+    bound: float
+
+    @classmethod
+    def read(cls, out: Path, params: Params) -> TrackingErrors | None:
+        from dat_runtime.results import read_trace
+
+        try:
+            table = read_trace(out)
+        except (OSError, ValueError):
+            return None
+        n = params.n_agents
+        x = table.column("x").to_numpy().reshape(-1, n)
+        r = table.column("r").to_numpy().reshape(-1, n)
+        have = np.isfinite(r)
+        with np.errstate(invalid="ignore"):  # a step no agent recorded: NaN
+            r_bar = np.where(have, r, 0.0).sum(axis=1, keepdims=True) / have.sum(
+                axis=1, keepdims=True
+            )
+        bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
+        return cls(np.abs(x - r_bar), bound)
+
+    def after(self, step: int | None, agents: list[int], what: str) -> dict:
+        """``error_at_<what>``: the largest error of ``agents`` at ``step``; and
+        ``steps_until_under_bound``: how many steps after it the largest error, averaged over
+        :data:`UNDER_BOUND_WINDOW` steps, is first under the bound (None: not within the run)."""
+        if step is None or not 0 <= step < len(self.error):
+            return {f"error_at_{what}": None, "steps_until_under_bound": None}
+        sub = self.error[step:, agents]
+        e = np.where(np.isnan(sub), -np.inf, sub).max(axis=1)  # NaN only where all are NaN
+        e[e == -np.inf] = np.nan
+        at = float(e[0]) if np.isfinite(e[0]) else None
+        w = UNDER_BOUND_WINDOW
+        under = None
+        if len(e) >= w:
+            means = np.convolve(np.nan_to_num(e, nan=np.inf), np.ones(w) / w, mode="valid")
+            hits = np.flatnonzero(means < self.bound)
+            under = int(hits[0]) if hits.size else None
+        return {f"error_at_{what}": at, "steps_until_under_bound": under}
+
+
+@dataclass
+class PlanRun:
+    """What the launcher knows of a fault plan it carried out: the injector's records, the
+    agents' progress (their heartbeats), the graph and the results directory."""
+
+    records: list[dict]
+    not_injected: list[dict]
+    progress: Any  # fault_plan.Progress
+    params: Params
+    out: Path
+
+    def errors(self) -> TrackingErrors | None:
+        return TrackingErrors.read(self.out, self.params)
+
+    def observe(
+        self,
+        rec: dict,
+        per_agent: list[dict],
+        results: dict[int, dict],
+        errors: TrackingErrors | None,
+    ) -> dict:
+        """``rec`` with ``observed``: how long the neighbours waited, the messages lost, the
+        error when the fault ended and the steps until it was under the bound again."""
+        rec = dict(rec)
+        start, end = rec.pop("injected_time"), rec.pop("ended_time", None)
+        agent = rec.get("agent")
+        if "skipped" in rec or "error" in rec:
+            return rec
+        observed: dict = {}
+        if agent is not None:
+            watched = [j for j, _ in self.params.neighbours(agent)]
+            a = per_agent[agent]
+            observed["messages_lost"] = a["neighbours_saw_lost"]
+        else:
+            watched = list(range(self.params.n_agents))
+            observed["messages_lost"] = sum(r.get("lost", 0) for r in results.values())
+        if rec["kind"] == "kill-agent":
+            back = self.progress.back_after(agent, start, rec.get("pid"))
+            end = back if back is not None else start
+            ended_step, what = per_agent[agent]["rejoined_at"], "rejoin"
+        elif rec["kind"] == "kill-monitor":
+            end, ended_step, what = start, rec["injected_at_step"], "fault"
+        else:  # stop-agent, restart-router: the fault ended when the signal or router came
+            ended_step, what = rec.get("ended_at_step"), "fault_end"
+        end = start if end is None else end
+        observed["neighbours_waited_s"] = {
+            str(j): round(self.progress.longest_wait(j, start, end), 3) for j in watched
+        }
+        if errors is not None:
+            observed |= errors.after(ended_step, [agent] if agent is not None else watched, what)
+        rec["observed"] = observed
+        return rec
 
 
 def add_to_summary(out: Path, faults: dict) -> None:
