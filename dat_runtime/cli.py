@@ -813,8 +813,15 @@ def _print_summary(summary: Summary) -> None:
 
 
 def _print_faults(faults: dict | None) -> None:
-    """The launcher's fault summary: agent processes that failed, restarts, rejoins."""
-    if not faults or not faults["agent_failures"]:
+    """The launcher's fault summary: the fault plan's faults injected, agent processes that
+    failed, restarts, rejoins."""
+    if not faults:
+        return
+    for rec in faults.get("injected", []):
+        say(_injected_line(rec))
+    for rec in faults.get("not_injected", []):
+        say(f"fault {rec['fault']} ({rec['kind']}): not injected: {rec['reason']}")
+    if not faults["agent_failures"]:
         return
     t = Table(
         title=f"faults: {faults['agent_failures']} agent failures, "
@@ -834,6 +841,30 @@ def _print_faults(faults: dict | None) -> None:
                 f"{a['neighbours_saw_gone']}/{a['neighbours_saw_back']}",
             )
     out_console.print(t)
+
+
+def _injected_line(rec: dict) -> str:
+    """One fault of the plan as carried out, and what was observed of it."""
+    who = f" agent {rec['agent']}" if "agent" in rec else ""
+    head = (
+        f"fault {rec['fault']} ({rec['kind']}{who}): at step {rec['injected_at_step']}, "
+        f"{rec['injected_at_s']:.2f} s"
+    )
+    if "skipped" in rec or "error" in rec:
+        return f"{head}: {rec.get('skipped') or rec.get('error')}"
+    obs = rec["observed"]
+    waited = max(obs["neighbours_waited_s"].values(), default=0.0)
+    error = next((v for k, v in obs.items() if k.startswith("error_at_")), None)
+    under = obs.get("steps_until_under_bound")
+    return (
+        f"{head}; neighbours waited up to {waited:.2f} s, lost {obs['messages_lost']}, "
+        f"error then {_fmt(error, 3)}, "
+        + (
+            "not under the bound by the end"
+            if under is None
+            else f"under the bound {under} steps on"
+        )
+    )
 
 
 def _is(err: BaseException, name: str) -> bool:
