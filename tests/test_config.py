@@ -164,7 +164,9 @@ def test_uniform_initial_references_are_seeded() -> None:
 
 
 def test_shipped_configs_load() -> None:
-    assert sorted(p.name for p in (ROOT / "configs").glob("*.toml")) == [
+    # configs/faults-*.toml are fault plans, laid over a config (tests/test_fault_plan.py)
+    names = [p.name for p in (ROOT / "configs").glob("*.toml")]
+    assert sorted(n for n in names if not n.startswith("faults-")) == [
         "geometric_10k.toml",
         "paper_example.toml",
     ]
