@@ -11,7 +11,10 @@
 
 The injector only sends signals and starts a router: the restarts that follow a kill are the
 supervisors' (:mod:`~dat_runtime.runtime.supervision`), which see a killed process as any
-failed one.
+failed one.  A router it starts again is started from its thread, and a launched process asks
+for SIGTERM when the thread that started it ends (``PR_SET_PDEATHSIG``): so the thread lives
+until the run's results are written (:meth:`Injector.finish` ends the injecting, then
+:meth:`Injector.close` the thread).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from dat_runtime.errors import ConfigError, DatError
 from dat_runtime.runtime.children import Child
 
 __all__ = [
+    "CLOSE_WAIT_S",
     "HEARTBEAT_S",
     "Injector",
     "Progress",
@@ -45,6 +49,9 @@ HEARTBEAT_S = 0.05
 the resolution of a plan's ``at_step`` under the lockstep clock and of the waits measured."""
 
 _TICK_S = 0.01
+
+CLOSE_WAIT_S = 5.0
+"""How long :meth:`Injector.close` waits for its thread (a router restart under way)."""
 
 
 def describe(f: cfg_mod.FaultConfig) -> str:
@@ -191,6 +198,7 @@ class Injector:
         self._pending = list(range(len(plan)))
         self._stopped: list[tuple[float, int, dict[str, Any]]] = []  # (resume at, agent, record)
         self._closed = threading.Event()
+        self._finished = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="fault-injector", daemon=True)
         self._thread.start()
 
@@ -209,7 +217,8 @@ class Injector:
         while not self._closed.wait(_TICK_S):
             self.progress.sample()
             now = time.time()
-            for k in [k for k in self._pending if self._due(self.plan[k], now)]:
+            due = [] if self._finished.is_set() else self._pending
+            for k in [k for k in due if self._due(self.plan[k], now)]:
                 self._pending.remove(k)
                 try:
                     rec = self._inject(k, now)
@@ -275,11 +284,18 @@ class Injector:
         rec["ended_time"] = now
         rec["ended_at_step"] = self.progress.step(agent)
 
+    def finish(self) -> None:
+        """Inject nothing more (the agents are done); an agent still stopped is still continued
+        when its time comes."""
+        self._finished.set()
+
     def close(self) -> list[dict[str, Any]]:
         """Stop carrying out the plan (what is still pending is not injected); an agent still
-        stopped is continued.  Returns the records, in the order the faults were injected."""
+        stopped is continued.  Returns within :data:`CLOSE_WAIT_S` the records, in the order
+        the faults were injected."""
+        self._finished.set()
         self._closed.set()
-        self._thread.join(5.0)
+        self._thread.join(CLOSE_WAIT_S)
         for _, agent, rec in self._stopped:
             self._resume(agent, rec)
         self._stopped.clear()

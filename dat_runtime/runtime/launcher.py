@@ -38,6 +38,12 @@ The launcher adds a ``faults`` section to ``summary.json``: per agent the exit s
 processes that failed, the restarts, the step the last one rejoined at, whether it finished, and
 how its neighbours' transports saw it (``gone``, ``back``, ``recovered`` and ``lost`` summed over
 the links from it).
+
+A fault plan (the config's ``[[faults]]``, docs/faults.md) is carried out by an
+:class:`~.fault_plan.Injector` from the common start on; the agents of such a run write heartbeat
+files (their steps) to a temporary directory, and ``faults`` then also lists each fault injected
+and what was observed of it.  ``router=True`` (``run --router``) starts a router first and makes
+every process its client, so that a plan can restart it.
 """
 
 from __future__ import annotations
@@ -66,6 +72,7 @@ from dat_runtime.runtime.children import (
     stop_bound,
     wait_ready,
 )
+from dat_runtime.runtime.fault_plan import CLOSE_WAIT_S as INJECTOR_CLOSE_S
 from dat_runtime.runtime.fault_plan import (
     HEARTBEAT_S,
     Injector,
@@ -103,9 +110,9 @@ STOP_GRACE_S = 5.0
 
 
 def stop_path_bound() -> float:
-    """The longest the launcher's stop path takes once it begins: the monitor supervisor's close,
-    then :func:`.stop_all` with :data:`STOP_GRACE_S`."""
-    return CLOSE_WAIT_S + stop_bound(STOP_GRACE_S)
+    """The longest the launcher's stop path takes once it begins: the fault injector's close,
+    the monitor supervisor's, then :func:`.stop_all` with :data:`STOP_GRACE_S`."""
+    return INJECTOR_CLOSE_S + CLOSE_WAIT_S + stop_bound(STOP_GRACE_S)
 
 
 @dataclass
@@ -251,6 +258,7 @@ def _launch(
     children: list[Child] = []
     supervisor: MonitorSupervisor | None = None
     injector: Injector | None = None
+    stopping = threading.Event()
     beats = Path(tempfile.mkdtemp(prefix="dat-run-heartbeats-")) if cfg.faults else None
     t0 = time.monotonic()
     try:
@@ -318,7 +326,8 @@ def _launch(
                 # on the injector's thread: SIGKILL, down_s later the same port again
                 routers[-1].proc.kill()
                 routers[-1].proc.wait(KILL_WAIT_S)
-                time.sleep(down_s)
+                if stopping.wait(down_s):  # the run is being stopped: no new child
+                    return
                 routers.append(spawn("router", router_args, env))
                 children.append(routers[-1])
                 wait_ready(routers[-1:], ready_timeout)
@@ -349,6 +358,15 @@ def _launch(
             limit=limit,
             check=check,
         )
+        if injector is not None:
+            injector.finish()
+        failed = [f"agent {i}" for i, c in codes.items() if c != 0]
+        try:
+            monitor_code = supervisor.wait(60 + rt.timeout_s + rt.monitor_outage_s, check)
+        except subprocess.TimeoutExpired:
+            raise TransportError("the monitor did not finish after the agents") from None
+        if monitor_code != 0:
+            raise TransportError(f"the monitor exited with status {monitor_code}")
         plan = None
         if injector is not None:
             records = injector.close()
@@ -357,13 +375,6 @@ def _launch(
                 for k in injector.pending
             ]
             plan = PlanRun(records, not_injected, injector.progress, params, out)
-        failed = [f"agent {i}" for i, c in codes.items() if c != 0]
-        try:
-            monitor_code = supervisor.wait(60 + rt.timeout_s + rt.monitor_outage_s, check)
-        except subprocess.TimeoutExpired:
-            raise TransportError("the monitor did not finish after the agents") from None
-        if monitor_code != 0:
-            raise TransportError(f"the monitor exited with status {monitor_code}")
         faults = fault_summary(restart, max_restarts, codes, history, agents, plan=plan)
         add_to_summary(out, faults)
         returncodes = {f"agent {i}": c for i, c in codes.items()} | {"monitor": monitor_code}
@@ -377,6 +388,7 @@ def _launch(
             out, n_agents - len(failed), returncodes, elapsed, supervisor.restarts, faults
         )
     finally:
+        stopping.set()
         if injector is not None:
             injector.close()
         if supervisor is not None:
