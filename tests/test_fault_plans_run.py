@@ -48,6 +48,10 @@ def _run(tmp_path: Path, name: str) -> tuple[config.Config, dict, dict[str, np.n
         assert rec["planned"] == {"at_step": f.at_step}
         assert rec["injected_at_step"] >= f.at_step  # lockstep: once the step was reached
         assert "skipped" not in rec and "error" not in rec
+        who = f" agent {rec['agent']}" if "agent" in rec else ""
+        assert f"fault {rec['fault']} ({f.kind}{who}): at step {rec['injected_at_step']}," in (
+            res.stdout.replace("\n", " ")  # the terminal may wrap the line
+        )
     return cfg, summary, trace(out, cfg.run.steps)
 
 
