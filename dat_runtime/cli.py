@@ -47,6 +47,7 @@ from dat_runtime.runtime.router import router_main
 from dat_runtime.runtime.session import Network
 from dat_runtime.runtime.signals import Stopped, on_signals
 from dat_runtime.sweep_plot import is_sweep, plot_sweep
+from dat_runtime.transport.ids import pool_ids
 
 app = typer.Typer(
     add_completion=False,
@@ -407,6 +408,15 @@ def agent(
             show_default=False,
         ),
     ] = None,
+    ids: Annotated[
+        str | None,
+        typer.Option(
+            "--ids",
+            help="Several agents in this process, on one Zenoh session: 0-249, 0,4,7-9, or "
+            "hostname:K (the StatefulSet ordinal p hosts agents p·K … p·K+K−1).",
+            show_default=False,
+        ),
+    ] = None,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfigOpt = None,
@@ -432,9 +442,12 @@ def agent(
     on_signals(die_with_parent=announce)
     try:
         s = _settings(ctx, settings.AgentSettings)
-        agent_id = s.agent_id()
+        if s.ids is not None and s.id is not None:
+            raise ConfigError("give --id (one agent) or --ids (several), not both")
         cfg = _load(s.config, list(s.sets), {})
         params = config.resolve(cfg, allow_inadmissible=s.allow_inadmissible)
+        hosted = () if s.ids is None else pool_ids(s.ids, params.n_agents)
+        agent_id = hosted[0] if hosted else s.agent_id()
         plan = AgentPlan(
             agent_app.agent_spec(cfg),
             params,
@@ -446,6 +459,7 @@ def agent(
             heartbeat=s.heartbeat,
             heartbeat_s=s.heartbeat_s,
             rejoin=s.rejoin,
+            agent_ids=hosted,
         )
     except Stopped:
         sys.exit(143)
@@ -597,6 +611,14 @@ def run(
         ),
     ] = "never",
     max_restarts: Annotated[int, typer.Option(help="Restarts allowed per agent.")] = 3,
+    agents_per_process: Annotated[
+        str | None,
+        typer.Option(
+            help="K | auto: up to K agents per process on one Zenoh session (auto: one process "
+            "per core); runtime.agents_per_process.",
+            show_default=False,
+        ),
+    ] = None,
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Start N agent processes and the monitor on this host, run, stop them, print the summary."""
@@ -609,6 +631,9 @@ def run(
             "algorithm.stages": stages,
             "runtime.clock": _text(clock),
             "runtime.period_ms": period_ms,
+            "runtime.agents_per_process": _text(agents_per_process)
+            if agents_per_process == "auto"
+            else agents_per_process,
             "algorithm.allow_inadmissible": _allow(allow_inadmissible),
         },
     )

@@ -262,6 +262,10 @@ class RuntimeConfig(_Model):
     start_at: float | None = None
     """Realtime: the common start time (Unix seconds) of agents started on their own; ``run``
     sets it for the agents it starts."""
+    agents_per_process: Annotated[int, Field(ge=1)] | Literal["auto"] = 1
+    """``run``: agents hosted by one process on one Zenoh session (docs/scaling.md); the N agents
+    are cut into slices of consecutive ids, at most this many each.  ``auto``: one process per
+    core of this host."""
     kalman: Literal["filterpy", "numpy"] = "numpy"
     """The agent process's Kalman filter: eq4-4 in numpy (the default; tests hold it equal to
     filterpy's KalmanFilter to 1e-12), or filterpy's KalmanFilter itself, whose import loads SciPy

@@ -138,6 +138,9 @@ class _Process(_Common):
 class AgentSettings(_Process):
     id: int | Literal["hostname"] | None = None
     """This agent's id: a number, or ``hostname`` (the StatefulSet ordinal of the host name)."""
+    ids: str | None = None
+    """Several agents in this process: ``0-249``, ``0,4,7-9``, or ``hostname:K`` (the StatefulSet
+    ordinal p of the host name hosts agents p·K … p·K + K − 1)."""
     expect_monitor: bool = False
     rejoin: bool = False
 

@@ -78,6 +78,7 @@ class AgentPlan:
     the launcher's ``GO``; ``expect_monitor``: wait for the monitor before starting and for its
     receipt of the telemetry at the end.  ``heartbeat``: write the heartbeat file there every
     ``heartbeat_s`` seconds.  ``rejoin``: a restarted agent joining a run under way.
+    ``agent_ids``: the agents of a pooled process (:mod:`.pool`; ``agent_id`` is the first).
     """
 
     spec: AgentSpec
@@ -91,6 +92,7 @@ class AgentPlan:
     heartbeat: Path | None = None
     heartbeat_s: float = 1.0
     rejoin: bool = False
+    agent_ids: tuple[int, ...] = ()  # several agents in this process (``--ids``): a pool
 
 
 def agent_main(plan: AgentPlan) -> AgentResult:
@@ -101,10 +103,16 @@ def agent_main(plan: AgentPlan) -> AgentResult:
     or from the common start time (realtime), out of step with every neighbour until their
     messages line up (see :mod:`dat_runtime.transport.zenoh_transport`).
 
+    ``plan.agent_ids``: the pooled agents run together (:func:`~.pool.pool_main`).
+
     With ``plan.announce``, the last line on stdout is ``RESULT <json>``: the first step and the
     steps run, the link counters summed over the neighbours and per neighbour (``links``; the
     launcher's fault summary reads it).
     """
+    if plan.agent_ids:  # several agents on one session (docs/scaling.md)
+        from dat_runtime.runtime.pool import pool_main
+
+        return pool_main(plan)
     rt, params, agent_id = plan.spec, plan.params, plan.agent_id
     if not 0 <= agent_id < params.n_agents:
         raise ConfigError(f"--id {agent_id}: the graph has agents 0..{params.n_agents - 1}")

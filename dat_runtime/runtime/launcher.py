@@ -59,6 +59,7 @@ from dat_runtime.runtime.supervision import (
 )
 from dat_runtime.settings import is_settings_variable
 from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.ids import process_slices, span
 
 __all__ = ["RESTART_POLICIES", "Launch", "check_policy", "launch"]
 
@@ -121,9 +122,13 @@ def launch(
 
         layout = Layout(Path(security_dir).resolve())
         layout.check(n_agents)
-    ports = free_tcp_ports(n_agents + 1)
+    # the agent processes, each keyed by its first agent: one agent each, or slices of them
+    hosts = {ids[0]: ids for ids in process_slices(cfg.runtime.agents_per_process, n_agents)}
+    if layout is not None and len(hosts) < n_agents:
+        raise ConfigError("--security-dir: every agent has its own identity, one per process")
+    ports = free_tcp_ports(len(hosts) + 1)
     monitor_ep = loopback(ports[0])
-    agent_ep = [loopback(p) for p in ports[1:]]
+    agent_ep = {i: loopback(p) for i, p in zip(hosts, ports[1:], strict=True)}
     # the children get their settings from here, not from this process's DAT_* / ZENOH_CONFIG
     env = {k: v for k, v in os.environ.items() if not is_settings_variable(k)}
     env.update(extra_env or {})
@@ -153,15 +158,18 @@ def launch(
         children.append(monitor)
         wait_ready([monitor], ready_timeout)
         agent_args = {}
-        for i in range(n_agents):
-            args = ["agent", str(run_cfg), "--id", str(i)]
+        host_of = {j: i for i, ids in hosts.items() for j in ids}
+        for i, ids in hosts.items():
+            who = ["--id", str(i)] if len(ids) == 1 else ["--ids", span(ids)]
+            args = ["agent", str(run_cfg), *who]
             args += ["--announce", "--expect-monitor", *extra]
             if layout is not None:
                 args += ["--zenoh-config", str(layout.agent_config(i)), "--zenoh-mode", "client"]
             else:
                 args += ["--listen", agent_ep[i]]
-                # a direct peer link to the monitor and to every neighbour j < i
-                for ep in [monitor_ep] + [agent_ep[j] for j, _ in params.neighbours(i) if j < i]:
+                # a direct peer link to the monitor and to every process hosting a neighbour j < i
+                lower = {host_of[j] for a in ids for j, _ in params.neighbours(a)} - {i}
+                for ep in [monitor_ep] + [agent_ep[h] for h in sorted(lower) if h < i]:
                     args += ["--connect", ep]
             agent_args[i] = args
         agents = {i: spawn(f"agent {i}", [*agent_args[i], "--wait-go"], env) for i in agent_args}
@@ -170,7 +178,7 @@ def launch(
         # a restarted monitor resumes from its journal and also dials every agent
         resume_args = [a if a != "--overwrite" else "--resume" for a in monitor_args]
         if layout is None:
-            resume_args += [arg for ep in agent_ep for arg in ("--connect", ep)]
+            resume_args += [arg for ep in agent_ep.values() for arg in ("--connect", ep)]
         supervisor = MonitorSupervisor(
             monitor, lambda: spawn("monitor", resume_args, env), children, monitor_restarts
         )
@@ -211,7 +219,12 @@ def launch(
             )
         elapsed = time.monotonic() - t0
         return Launch(
-            out, n_agents - len(failed), returncodes, elapsed, supervisor.restarts, faults
+            out,
+            n_agents - sum(len(hosts[i]) for i in codes if codes[i]),
+            returncodes,
+            elapsed,
+            supervisor.restarts,
+            faults,
         )
     finally:
         if supervisor is not None:

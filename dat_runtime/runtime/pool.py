@@ -1,0 +1,253 @@
+"""A pooled agent process: the agents of ``dat-runtime agent --ids 0-249`` on one Zenoh session,
+computed together (docs/scaling.md, "Pooled agents").
+
+:func:`pool_main` is :func:`~dat_runtime.runtime.agent_process.agent_main` for several agents:
+the same start (neighbours, monitor, the launcher's ``GO``, or a rejoin), the same end (the
+monitor's receipt of every agent's telemetry).  Per step m (:func:`run_pool`)::
+
+    x̂ = core.predict(m)                      # every hosted row: eq4-4, eq4-2, eq4-3
+    transport.publish_all(m, x̂)              # one payload per agent, on its own key
+    ... the telemetry records and batches, per agent
+    transport.collect_into(m, remote, in)    # the remote neighbours' step-m messages
+    core.decide_and_apply(m, remote, in)     # θ per link (the shim's draws), eq4-1, eq4-5
+
+Co-hosted agents' messages are taken from memory (:mod:`dat_runtime.transport.pooled`).  Each
+hosted agent sends its own telemetry batches with its own link counters, exactly as a single
+agent's (:mod:`dat_runtime.runtime.telemetry`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dat_runtime.errors import ConfigError
+from dat_runtime.runtime import protocol
+from dat_runtime.runtime.agent import AgentResult, rss_mb
+from dat_runtime.runtime.agent_process import (
+    AgentPlan,
+    _start,
+    _wait_for_the_monitor,
+)
+from dat_runtime.runtime.clock import Clock, Realtime
+from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
+from dat_runtime.runtime.pool_core import PoolCore
+from dat_runtime.runtime.session import open_session, session_mode
+from dat_runtime.runtime.telemetry import COUNTERS
+from dat_runtime.transport import keys
+from dat_runtime.transport.base import LinkCounters
+from dat_runtime.transport.ids import span
+from dat_runtime.transport.pooled import PooledTransport
+from dat_runtime.transport.shim import GilbertElliott
+
+__all__ = ["pool_main", "run_pool"]
+
+
+def pool_main(plan: AgentPlan) -> AgentResult:
+    """Run the agents ``plan.agent_ids`` to the end of the run; returns what they did together
+    (steps, counters summed over every link of the pool).  With ``plan.announce`` the last line is
+    ``RESULT <json>``: the pool's first agent as ``agent``, its ids as ``agents``, and ``links``
+    per sender j summed over j's hosted receivers."""
+    rt, params, ids = plan.spec, plan.params, tuple(sorted(plan.agent_ids))
+    bad = [i for i in ids if not 0 <= i < params.n_agents]
+    if bad:
+        raise ConfigError(
+            f"--ids: agents {span(bad)} are not in the graph (agents 0..{params.n_agents - 1})"
+        )
+    if rt.sensor == "external":
+        raise ConfigError("runtime.sensor = 'external' needs one agent per process (--id)")
+    keys.validate_run(rt.run)
+    hb = open_heartbeat(
+        plan.heartbeat,
+        plan.heartbeat_s,
+        role="agent",
+        ident=ids[0],
+        steps=rt.steps,
+        step_bound_s=rt.step_bound_s,
+    )
+    hb.waiting(rt.ready_timeout_s, "the Zenoh session")
+    who = f"agents {span(ids)}"
+    session = open_session(plan.net, rt.lease_ms, rt.ready_timeout_s, who)
+    try:
+        transport = PooledTransport(
+            session,
+            own_session=True,
+            run=rt.run,
+            agents=ids,
+            neighbours={i: [j for j, _ in params.neighbours(i)] for i in ids},
+            n=params.stages,
+            timeout=rt.timeout_s,
+            telemetry_cache=rt.telemetry_cache,
+            hold_when_cut_off=session_mode(plan.net) == "client",
+            rejoin=plan.rejoin,
+            final_step=rt.steps - 1,
+            vanished_wait=rt.restart_wait_s,
+        )
+    except BaseException:
+        session.close()
+        raise
+    try:
+        start, clock = _start(plan, transport, hb)  # type: ignore[arg-type]
+        core = PoolCore(
+            params,
+            ids,
+            rt.seed,
+            mode=plan.mode,
+            latency=rt.latency,
+            burst=rt.burst and GilbertElliott(**rt.burst),
+            start=start,
+        )
+        if isinstance(clock, Realtime):
+            hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
+        result, links = run_pool(
+            core,
+            transport,
+            clock,
+            rt.steps,
+            telemetry_every=rt.telemetry_every,
+            start=start,
+            heartbeat=hb,
+        )
+        if plan.expect_monitor:
+            _wait_for_the_monitor(transport, rt, result)  # type: ignore[arg-type]
+        hb.done(result.steps_done)
+    finally:
+        transport.close()
+    if plan.announce:
+        report = {
+            "agent": ids[0],
+            "agents": list(ids),
+            "start": result.start,
+            "steps": result.steps_done,
+        }
+        protocol.announce_result(report | result.counters.as_dict() | {"links": links})
+    return result
+
+
+class _Links:
+    """The per-link counters of the pool: the remote senders' from the transport (the same for
+    each of their hosted receivers), the co-hosted ones' received at every step collected, and the
+    shim's injected drops and the predictions the algorithm used, per link."""
+
+    def __init__(self, core: PoolCore, transport: PooledTransport) -> None:
+        self.core, self.transport = core, transport
+        index = core.remote_index
+        self.remote = core.link_remote
+        self.remote_of = np.asarray(
+            [index.get(int(j), 0) for j in core.link_sender], dtype=np.int64
+        )
+        links = len(core.link_sender)
+        self.injected = np.zeros(links, dtype=np.int64)
+        self.delivered = np.zeros(links, dtype=np.int64)
+        self.collected = 0  # steps collected (a co-hosted sender's message is always in)
+
+    def step(self, theta: NDArray[np.bool_], used: NDArray[np.bool_]) -> None:
+        self.injected += ~theta
+        self.delivered += used
+        self.collected += 1
+
+    def table(self) -> dict[str, NDArray[np.int64]]:
+        """Every counter per link, in the pool's link order."""
+        remote = self.transport.counters()
+        names = LinkCounters.__slots__
+        per_sender = {
+            name: np.asarray([getattr(remote[j], name) for j in self.transport.neighbours] or [0])
+            for name in names
+        }
+        out = {}
+        for name in names:
+            local = self.collected if name == "received" else 0
+            out[name] = np.where(self.remote, per_sender[name][self.remote_of], local)
+        out["injected_drops"] = out["injected_drops"] + self.injected
+        return out
+
+    def per_agent(self, table: dict[str, NDArray[np.int64]]) -> dict[str, NDArray[np.int64]]:
+        """Each counter summed over each hosted agent's links."""
+        k = len(self.core.ids)
+        rec = self.core.link_receiver
+        return {
+            name: np.bincount(rec, weights=v, minlength=k).astype(np.int64)
+            for name, v in table.items()
+        }
+
+
+def run_pool(
+    core: PoolCore,
+    transport: PooledTransport,
+    clock: Clock,
+    steps: int,
+    *,
+    telemetry_every: int = 1,
+    start: int = 0,
+    heartbeat: Heartbeat | NullHeartbeat | None = None,
+) -> tuple[AgentResult, dict[str, dict[str, int]]]:
+    """Run steps ``start`` … ``steps − 1`` of every hosted agent; returns what was done and the
+    counters per sender (summed over its hosted receivers).  Telemetry goes out per agent in
+    batches of ``telemetry_every`` steps, the last one when the loop ends for any reason."""
+    k, n = len(core.ids), core.params.stages
+    ids = core.ids.tolist()
+    links = _Links(core, transport)
+    remote = np.zeros((len(transport.neighbours), n))
+    present = np.zeros(len(transport.neighbours), dtype=bool)
+    rows = np.empty((telemetry_every, k, n + 2))
+    count, first = 0, start
+    bounds = np.concatenate([[0], np.cumsum(core.degree)]).tolist()
+
+    def send() -> None:
+        table = links.table()
+        sums = links.per_agent(table)
+        tails = np.stack([sums[c] for c in COUNTERS], axis=1).astype(np.float64)
+        per_link = np.stack(
+            [links.delivered, table["injected_drops"], table["lost"]], axis=1
+        ).astype(np.float64)
+        body = rows[:count]
+        for r, i in enumerate(ids):
+            values = np.concatenate(
+                [body[:, r, :].ravel(), tails[r], per_link[bounds[r] : bounds[r + 1]].ravel()]
+            )
+            transport.publish_telemetry_of(i, first, values)
+
+    done = start
+    warmup = start + min(100, (steps - start) // 10)
+    t_warm, cpu_warm, rss_warm = time.perf_counter(), time.thread_time(), float("nan")
+    beat = heartbeat.step if heartbeat is not None else None
+    deadline = clock.deadline
+    try:
+        for m in clock.steps(steps, start):
+            if m == warmup:
+                t_warm, cpu_warm, rss_warm = time.perf_counter(), time.thread_time(), rss_mb()
+            x_hat = core.predict(m)  # eq4-4, eq4-2, eq4-3
+            transport.publish_all(m, x_hat)
+            if beat is not None:
+                beat(done)
+            if count == telemetry_every:  # steps first … m − 1, counters up to m − 1
+                send()
+                count, first = 0, m
+            rec = rows[count]
+            rec[:, :n] = core.x  # x(m): u(m) is not applied yet
+            rec[:, n] = core.r_seen
+            rec[:, n + 1] = core.r_used
+            count += 1
+            transport.collect_into(m, remote, present, deadline(m))
+            core.decide_and_apply(m, remote, present)  # eq4-1, eq4-5
+            links.step(core.theta, core.used)
+            done = m + 1
+    finally:
+        count = min(count, done - first)  # a step interrupted before its decision is not reported
+        if count:
+            send()
+    elapsed = time.perf_counter() - t_warm
+    timed = done - warmup
+    rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")
+    cpu = 1e6 * (time.thread_time() - cpu_warm) / timed if timed > 0 else float("nan")
+    table = links.table()
+    total = LinkCounters(*[int(table[name].sum()) for name in LinkCounters.__slots__])
+    by_sender: dict[str, dict[str, int]] = {}
+    for e, j in enumerate(core.link_sender.tolist()):
+        entry = by_sender.setdefault(str(j), dict.fromkeys(LinkCounters.__slots__, 0))
+        for name in LinkCounters.__slots__:
+            entry[name] += int(table[name][e])
+    result = AgentResult(done - start, total, clock.overruns, rate, rss_warm, start, cpu)
+    return result, by_sender

@@ -1,0 +1,309 @@
+"""Zenoh transport of a pool: several agents of one process on one session (docs/scaling.md).
+
+Every hosted agent i keeps what a single agent's :class:`ZenohTransport` declares for it, on the
+same keys and with the same payloads, so a hosted agent looks no different on the wire: its
+prediction publisher (``CongestionControl.BLOCK``), its telemetry advanced publisher with its
+cache, its ``ack`` ring subscriber, its ``latest`` queryable (its own last predictions) and its
+liveliness token, declared last, after every subscriber of the pool.
+
+The receiving side is ZenohTransport's, over the pool's *remote* neighbours R (the senders of the
+hosted agents' links that run in other processes): one subscriber per key of R (no wildcard: a
+process then receives only what its agents use), one liveliness subscriber, one neighbour state
+machine (:mod:`dat_runtime.transport.neighbours`) for R.  The hosted agents move together, a step
+at a time, so their collect of step m waits for the step-m message of every live remote
+neighbour of any of them, and the rules (timeouts, liveliness, out of step, asking ``latest``)
+decide per remote sender j once for all of j's hosted receivers.  The per-link counters of a
+receiver i are then those of j (each receiver would have counted the same events).
+
+Messages between co-hosted agents stay in the process (:mod:`dat_runtime.runtime.pool`): they are
+still published on the sender's key for anyone subscribed, but the receiving agents of the pool
+take them from memory, never lost, late or invalid, and the fault shim's θ applies to them as to
+any link.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+import zenoh.ext
+from numpy.typing import NDArray
+
+from dat_runtime.errors import CodecError, ConfigError, TransportError
+from dat_runtime.transport import codec, keys
+from dat_runtime.transport.ids import span
+from dat_runtime.transport.neighbours import ANSWER_DEPTH, Neighbours
+from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
+from dat_runtime.transport.zenoh_transport import ZenohTransport
+
+__all__ = ["PooledTransport"]
+
+_HEADER = np.dtype(
+    [
+        ("magic", "S4"),
+        ("version", "u1"),
+        ("kind", "u1"),
+        ("flags", "<u2"),
+        ("agent", "<u4"),
+        ("n", "<u4"),
+        ("run", "<u8"),
+        ("step", "<u8"),
+        ("count", "<u4"),
+        ("reserved", "<u4"),
+    ]
+)
+assert _HEADER.itemsize == codec.HEADER_SIZE
+
+
+class PooledTransport(ZenohTransport):
+    """The hosted agents' entities on one session, and the collect over their remote neighbours
+    (module docstring).  ``neighbours``: each hosted agent's neighbour ids."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        *,
+        run: str,
+        agents: Sequence[int],
+        neighbours: Mapping[int, Iterable[int]],
+        n: int,
+        timeout: float = 5.0,
+        window: int = 1024,
+        capacity: int = 1024,
+        recheck: float = 0.005,
+        gone_grace: float = 0.1,
+        own_session: bool = False,
+        telemetry_cache: int = 1024,
+        heartbeat_s: float = 0.5,
+        rejoin: bool = False,
+        ask_every: float = 0.2,
+        hold_when_cut_off: bool = False,
+        final_step: int | None = None,
+        vanished_wait: float = 0.0,
+    ) -> None:
+        keys.validate_run(run)
+        ids = tuple(sorted(set(agents)))
+        if not ids:
+            raise ConfigError("a pool needs at least one agent")
+        if n < 1:
+            raise ConfigError(f"n must be >= 1, got {n}")
+        if timeout <= 0 or window < 1 or capacity < 1 or telemetry_cache < 1:
+            raise ConfigError("timeout must be > 0, window, capacity and telemetry_cache >= 1")
+        remote = tuple(sorted({j for i in ids for j in neighbours[i]} - set(ids)))
+        self._session = session
+        self._own_session = own_session
+        self._run = run
+        self._run_id = codec.run_id(run)
+        self._agent = ids[0]  # names the pool in messages
+        self.agents = ids
+        self._neighbours = remote
+        self._n = n
+        self._recheck = float(recheck)
+        self._closed = False
+        self._rules = Neighbours(
+            remote,
+            run_id=self._run_id,
+            n=n,
+            now=time.monotonic(),
+            timeout=timeout,
+            window=window,
+            gone_grace=gone_grace,
+            ask_every=ask_every,
+            rejoin=rejoin,
+            hold_when_cut_off=hold_when_cut_off,
+            final_step=final_step,
+            vanished_wait=vanished_wait,
+        )
+        self._answers: deque[tuple[int, bytes | None, float]] = deque()
+        self._inbox: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
+        self._live_queue: deque[zenoh.Sample] = deque()
+        self._inbox_cap = capacity * max(1, len(remote))
+        self._ask_every = float(ask_every)
+        self._hold = bool(hold_when_cut_off)
+        self._latest_of: dict[int, deque[bytes]] = {i: deque(maxlen=ANSWER_DEPTH) for i in ids}
+        self._acked_of = {i: (0, 0) for i in ids}
+        # which hosted agents have a remote neighbour: their publishers must match before the start
+        self._needs_match = [i for i in ids if set(neighbours[i]) - set(ids)]
+        # the K prediction payloads of a step, made in one buffer: the header of each, then its n
+        # values (the layout of codec.encode_prediction)
+        self._wire = np.zeros(len(ids), dtype=[("h", _HEADER), ("v", "<f8", (n,))])
+        h = self._wire["h"]
+        h["magic"], h["version"], h["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.PREDICTION
+        h["agent"], h["n"], h["run"], h["count"] = ids, n, self._run_id, n
+        self._size = self._wire.dtype.itemsize
+        self._pubs: dict[int, Any] = {}
+        self._tel_pubs: dict[int, Any] = {}
+        self._ack_subs: dict[int, Any] = {}
+        self._queryables: dict[int, Any] = {}
+        self._tokens: dict[int, Any] = {}
+        self._subs: dict[int, Any] = {}
+        self._meas_sub = None
+        self.measurement_invalid = 0
+        block = zenoh.CongestionControl.BLOCK
+        try:
+            with zenoh_errors(TransportError, f"pool {ids[0]}..: declaring Zenoh entities failed"):
+                self._subs = {
+                    j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                    for j in remote
+                }
+                self._live_sub = session.liveliness().declare_subscriber(
+                    keys.all_alive(run), self._on_liveliness, history=True
+                )
+                for i in ids:
+                    self._pubs[i] = session.declare_publisher(
+                        keys.predicted(run, i), congestion_control=block
+                    )
+                    self._ack_subs[i] = session.declare_subscriber(
+                        keys.ack(run, i), zenoh.handlers.RingChannel(4)
+                    )
+                    self._tel_pubs[i] = zenoh.ext.declare_advanced_publisher(
+                        session,
+                        keys.telemetry(run, i),
+                        congestion_control=block,
+                        cache=zenoh.ext.CacheConfig(
+                            max_samples=telemetry_cache,
+                            replies_config=zenoh.ext.RepliesConfig(congestion_control=block),
+                        ),
+                        sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                            heartbeat=heartbeat_s, sporadic_heartbeat=None
+                        ),
+                        publisher_detection=True,
+                    )
+                    self._queryables[i] = session.declare_queryable(
+                        keys.latest(run, i), self._answer_for(i)
+                    )
+                for i in ids:
+                    self._tokens[i] = session.liveliness().declare_token(keys.alive(run, i))
+        except TransportError:
+            self.close()
+            raise
+
+    # -- start barrier ---------------------------------------------------------------------------
+
+    def wait_ready(self, timeout: float = 10.0, *, any_neighbour: bool = False) -> None:
+        """Block until every remote neighbour (``any_neighbour``: at least one) is alive and the
+        prediction publisher of every hosted agent with a remote neighbour has matching
+        subscribers.  Raises TransportError on timeout, naming what is missing."""
+        end = time.monotonic() + timeout
+        while True:
+            self._poll_liveliness()
+            alive = self._rules.alive()
+            missing = [j for j in self._neighbours if j not in alive]
+            unmatched = [i for i in self._needs_match if not self._pubs[i].matching_status.matching]
+            if any_neighbour:
+                enough = not self._neighbours or len(missing) < len(self._neighbours)
+            else:
+                enough = not missing
+            if enough and not unmatched:
+                return
+            if time.monotonic() >= end:
+                raise TransportError(
+                    f"agents {span(self.agents)}: not ready after {timeout} s (remote "
+                    f"neighbours not seen: {span(missing)}; publishers not matched: "
+                    f"{span(unmatched)})"
+                )
+            time.sleep(0.002)
+
+    # -- per step --------------------------------------------------------------------------------
+
+    def publish_all(self, step: int, predicted: NDArray[np.float64]) -> None:
+        """Publish every hosted agent's x̂_i(m+τ|m), ``predicted`` of shape (K, n) in the order of
+        :attr:`agents`, each on its own key (one payload each, as a single agent's)."""
+        wire = self._wire
+        wire["h"]["step"] = step
+        wire["v"] = predicted
+        data, size = wire.tobytes(), self._size
+        for r, i in enumerate(self.agents):
+            payload = data[r * size : (r + 1) * size]
+            self._latest_of[i].append(payload)
+            self._pubs[i].put(payload)
+
+    def publish(self, step: int, predicted: NDArray[np.float64]) -> None:
+        """Not for a pool: its agents publish together (:meth:`publish_all`)."""
+        raise TransportError("a pool publishes all its agents at once (publish_all)")
+
+    def publish_telemetry_of(self, agent: int, step: int, values: NDArray[np.float64]) -> None:
+        """Publish hosted agent ``agent``'s telemetry vector (as ZenohTransport's, on its key)."""
+        self._tel_pubs[agent].put(
+            codec.encode(codec.Kind.TELEMETRY, self._run_id, agent, step, self._n, values),
+            timestamp=self._session.new_timestamp(),
+        )
+
+    def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
+        """Not for a pool: telemetry is per hosted agent (:meth:`publish_telemetry_of`)."""
+        raise TransportError("a pool publishes telemetry per agent (publish_telemetry_of)")
+
+    def collect_into(
+        self,
+        step: int,
+        out: NDArray[np.float64],
+        present: NDArray[np.bool_],
+        deadline: float | None,
+    ) -> None:
+        """Collect the remote neighbours' step-``step`` predictions (lockstep, or realtime with a
+        deadline) into ``out`` (R, n) in the order of :attr:`neighbours`; ``present`` (R,) says
+        which arrived."""
+        inbox = self.collect(step, deadline)
+        for c, j in enumerate(self._neighbours):
+            x_j = inbox[j]
+            if x_j is None:
+                present[c] = False
+            else:
+                present[c] = True
+                out[c] = x_j
+
+    # -- the monitor's receipts ------------------------------------------------------------------
+
+    def acknowledged_of(self, agent: int, first: int = 0) -> int:
+        """As :meth:`ZenohTransport.acknowledged`, for hosted agent ``agent``."""
+        sub = self._ack_subs[agent]
+        while (sample := sub.try_recv()) is not None:
+            try:
+                msg = codec.decode(
+                    sample.payload.to_bytes(),
+                    kind=codec.Kind.ACK,
+                    run=self._run_id,
+                    sender=agent,
+                    step=2**63,
+                    window=2**63,
+                    n=self._n,
+                )
+            except CodecError:
+                continue
+            self._acked_of[agent] = (int(msg.values[0]), msg.step)
+        begin, end = self._acked_of[agent]
+        return max(0, end - first) if begin <= first else 0
+
+    def acknowledged(self, first: int = 0) -> int:
+        """The fewest steps the monitor holds of any hosted agent."""
+        return min(self.acknowledged_of(i, first) for i in self.agents)
+
+    # -- internals -------------------------------------------------------------------------------
+
+    def _answer_for(self, agent: int) -> Any:
+        latest, key = self._latest_of[agent], keys.latest(self._run, agent)
+
+        def answer(query: zenoh.Query) -> None:  # a Zenoh thread
+            with session_gone():
+                for payload in list(latest):
+                    query.reply(key, payload)
+
+        return answer
+
+    def close(self) -> None:
+        """Undeclare everything (tokens first, so neighbours stop waiting) and close an owned
+        session.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        undeclare(*getattr(self, "_tokens", {}).values())
+        for name in ("_queryables", "_pubs", "_tel_pubs", "_ack_subs", "_subs"):
+            undeclare(*getattr(self, name, {}).values())
+        undeclare(getattr(self, "_live_sub", None))
+        if self._own_session:
+            self._session.close()
