@@ -1,5 +1,5 @@
-"""Agent id sets of pooled processes: ``--ids`` lists, the slices ``run --agents-per-process``
-makes, and the check that a set of processes hosts every agent exactly once (docs/scaling.md).
+"""Agent id sets of pooled processes: ``--ids`` lists and the slices ``run --agents-per-process``
+makes (docs/scaling.md).
 
 Pure functions of integers: no Zenoh, no numpy.
 """
@@ -9,11 +9,11 @@ from __future__ import annotations
 import os
 import re
 import socket
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 
 from dat_runtime.errors import ConfigError
 
-__all__ = ["check_cover", "parse_ids", "pool_ids", "process_slices", "slices", "span"]
+__all__ = ["parse_ids", "pool_ids", "process_slices", "slices", "span"]
 
 
 def span(ids: Iterable[int]) -> str:
@@ -104,26 +104,3 @@ def process_slices(setting: int | str, n_agents: int) -> list[tuple[int, ...]]:
     if isinstance(setting, bool) or not isinstance(setting, int):
         raise ConfigError(f"runtime.agents_per_process {setting!r}: a number >= 1 or 'auto'")
     return slices(n_agents, setting)
-
-
-def check_cover(hosted: Sequence[Sequence[int]], n_agents: int) -> None:
-    """Raise ConfigError, in one line, unless the processes' id sets host every agent
-    0 … N − 1 exactly once: agents claimed by two processes, agents nobody runs."""
-    owner: dict[int, int] = {}
-    twice: set[int] = set()
-    for p, ids in enumerate(hosted):
-        for i in ids:
-            if i in owner and owner[i] != p:
-                twice.add(i)
-            owner.setdefault(i, p)
-    outside = [i for i in owner if not 0 <= i < n_agents]
-    missing = [i for i in range(n_agents) if i not in owner]
-    problems = []
-    if twice:
-        problems.append(f"agents {span(twice)} are hosted by more than one process")
-    if missing:
-        problems.append(f"agents {span(missing)} are hosted by no process")
-    if outside:
-        problems.append(f"agents {span(outside)} are not in the graph (0..{n_agents - 1})")
-    if problems:
-        raise ConfigError("; ".join(problems))

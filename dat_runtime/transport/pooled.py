@@ -177,11 +177,36 @@ class PooledTransport(ZenohTransport):
                     self._queryables[i] = session.declare_queryable(
                         keys.latest(run, i), self._answer_for(i)
                     )
+                taken = self._hosted_elsewhere()
+                if taken:
+                    raise ConfigError(
+                        f"agents {span(taken)} are already run by another process (their "
+                        f"liveliness tokens {keys.all_alive(run)} exist): each agent must be "
+                        "hosted by exactly one process"
+                    )
                 for i in ids:
                     self._tokens[i] = session.liveliness().declare_token(keys.alive(run, i))
-        except TransportError:
+        except BaseException:
             self.close()
             raise
+
+    def _hosted_elsewhere(self, timeout: float = 1.0) -> list[int]:
+        """The hosted agents whose liveliness token another process already declares (those it
+        can reach now: a process started at the same moment, or not yet linked, is not seen)."""
+        found: set[int] = set()
+        mine = set(self.agents)
+        with session_gone():
+            replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    j = keys.agent_of(str(reply.ok.key_expr), self._run)
+                except CodecError:
+                    continue
+                if j in mine:
+                    found.add(j)
+        return sorted(found)
 
     # -- start barrier ---------------------------------------------------------------------------
 
