@@ -282,15 +282,17 @@ def _pool_pid(launcher: int, first: str) -> int | None:
 def test_a_killed_pool_takes_its_agents_down_and_all_rejoin_after_the_restart(
     tmp_path: Path,
 ) -> None:
-    """A ring of 12 agents in 3 processes of 4; SIGKILL the middle one (agents 4-7) mid-run: its
-    neighbours 3 and 8 see their neighbour go, the supervisor restarts the process, its 4 agents
-    rejoin at the current step with fresh state, and their error comes back under the bound."""
+    """A ring of 12 agents in 3 processes of 4; SIGKILL the middle one (agents 4-7) mid-run: the
+    processes of agents 3 and 8 see their neighbour go (lockstep: they hold for it), the
+    supervisor restarts the process, its 4 agents rejoin at the current step with fresh state, and
+    their error comes back under the bound."""
     steps = 3000
     out = tmp_path / "crash"
     run = start(
         "run", "--steps", str(steps), "--seed", "3", "--agents-per-process", "4",
         "--set", "graph={kind='ring', agents=12}", "--set", "init.x=20.0",
         "--set", "reference.initial={kind='uniform', low=0.0, high=4.0, seed=7}",
+        "--set", "reference.input={kind='zero'}",
         "--restart", "on-failure", "--max-restarts", "1", "--out", str(out),
     )  # fmt: skip
     try:
@@ -327,8 +329,10 @@ def test_a_killed_pool_takes_its_agents_down_and_all_rejoin_after_the_restart(
     recorded = np.isfinite(x).sum(axis=0)
     for i in range(12):
         assert net["received"][i] + net["lost"][i] == 2 * recorded[i], (i, net)
-    assert net["lost"][3] > 0 and net["lost"][8] > 0  # the survivors next to the gap lost messages
-    params = paper("graph={kind='ring', agents=12}",
+    # agent 3's process saw agent 4 go and come back (the faults table names processes by their
+    # first agent, and counts the links from that agent)
+    assert a["neighbours_saw_gone"] >= 1 and a["neighbours_saw_back"] >= 1, a
+    params = paper("graph={kind='ring', agents=12}", "reference.input={kind='zero'}",
                    "reference.initial={kind='uniform', low=0.0, high=4.0, seed=7}")  # fmt: skip
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
     error = np.abs(x[:, down] - r.mean(axis=1, where=np.isfinite(r))[:, None])
