@@ -12,7 +12,8 @@ transport delivered it.  The fault shim's draws are made per directed link of th
 decides with its own x̂_i(m) and x̂_j(m − d), none before step d), as
 :class:`~dat_runtime.transport.shim.FaultShim` makes them for one agent.
 
-Loads numpy only (no SciPy: the sums over links are a gather and a segmented sum).
+Loads numpy only (no SciPy: the sums over links are one dense product with the pool's rows of
+the delivered links, K × (K + R) weights).
 """
 
 from __future__ import annotations
@@ -72,10 +73,11 @@ class PoolCore:
         self.link_sender = np.asarray(send, dtype=np.int64)  # agent id of the sender
         self._sender_col = np.asarray([self._col[j] for j in send], dtype=np.int64)
         self.link_remote = self._sender_col >= k  # the sender runs in another process
+        self._remote_links = np.flatnonzero(self.link_remote)
+        self._remote_source = self._sender_col[self._remote_links] - k  # index in ``remote``
+        self._weights = np.zeros((k, k + len(remote)))  # W(m): w_ij(m) at [row of i, row of j]
         counts = np.bincount(self.link_receiver, minlength=k)
         self.degree = counts
-        self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        self._has_links = counts > 0
         receivers = self.ids[self.link_receiver]
         self._keys = drops.link_keys(seed, 0, receivers, self.link_sender, params.drop_model)
         self._thresh = drops.threshold(np.asarray(prob, dtype=np.float64))
@@ -189,18 +191,17 @@ class PoolCore:
         if m < self._latency:  # nothing published d steps before: no neighbour's value yet
             used = np.zeros_like(theta)
         else:
-            arrived = np.ones(len(theta), dtype=bool)
-            arrived[self.link_remote] = self._present[stale][self._sender_col[self.link_remote] - k]
-            used = theta & arrived
+            used = theta.copy()
+            used[self._remote_links] &= self._present[stale][self._remote_source]
         self.used = used
-        x_nb = self._ring[stale]
-        # Σ_j w_ij (x̂_i − x̂_j) = d̃_i x̂_i − Σ_j w_ij x̂_j, the sum over each row's links in order
-        weighted = x_nb[self._sender_col] * used[:, None]
-        sums = np.zeros_like(self.x_out)
-        if len(weighted):
-            sums[self._has_links] = np.add.reduceat(weighted, self._starts, axis=0)[self._has_links]
-        delivered_degree = np.bincount(self.link_receiver, weights=used, minlength=k)
-        cons = delivered_degree[:, None] * self.x_out - sums
+        # Σ_j w_ij (x̂_i − x̂_j) = d̃_i x̂_i − Σ_j w_ij x̂_j, with W(m) the pool's rows of the
+        # delivered links over [hosted rows, remote neighbours] (one product: the cost of a
+        # step is then a few numpy calls whatever the number of links)
+        weights = self._weights
+        weights.fill(0.0)
+        weights[self.link_receiver, self._sender_col] = used
+        sums = weights @ self._ring[stale]
+        cons = weights.sum(axis=1)[:, None] * self.x_out - sums
         p = self.params
         decide(self.x_out, self.r_out, cons, p.eps, p.alpha, out=self._u)
         if self.line is None:

@@ -24,6 +24,7 @@ any link.
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
@@ -193,20 +194,11 @@ class PooledTransport(ZenohTransport):
     def _hosted_elsewhere(self, timeout: float = 1.0) -> list[int]:
         """The hosted agents whose liveliness token another process already declares (those it
         can reach now: a process started at the same moment, or not yet linked, is not seen)."""
-        found: set[int] = set()
-        mine = set(self.agents)
-        with session_gone():
-            replies = self._session.liveliness().get(keys.all_alive(self._run), timeout=timeout)
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                try:
-                    j = keys.agent_of(str(reply.ok.key_expr), self._run)
-                except CodecError:
-                    continue
-                if j in mine:
-                    found.add(j)
-        return sorted(found)
+        return sorted(set(self.agents) & _tokens(self._session, self._run, timeout))
+
+    def _tokens_present(self, timeout: float) -> set[int]:
+        """The remote neighbours whose liveliness token a (complete) liveliness query finds."""
+        return set(self._rules.nb) & _tokens(self._session, self._run, timeout)
 
     # -- start barrier ---------------------------------------------------------------------------
 
@@ -332,3 +324,28 @@ class PooledTransport(ZenohTransport):
         undeclare(getattr(self, "_live_sub", None))
         if self._own_session:
             self._session.close()
+
+
+def _tokens(session: zenoh.Session, run: str, timeout: float) -> set[int]:
+    """The agents whose liveliness token a liveliness query finds within ``timeout`` seconds.
+
+    The replies go to a callback, not a channel, and the wait is this function's own: with
+    hundreds of tokens a bounded reply channel fills up while Zenoh delivers into it.
+    """
+    found: set[int] = set()
+    done = threading.Event()
+
+    def on_reply(reply: zenoh.Reply) -> None:  # a Zenoh thread
+        if reply.ok is None:
+            return
+        try:
+            found.add(keys.agent_of(str(reply.ok.key_expr), run))
+        except CodecError:
+            pass
+
+    with session_gone():  # the session is closing
+        session.liveliness().get(
+            keys.all_alive(run), zenoh.handlers.Callback(on_reply, done.set), timeout=timeout
+        )
+        done.wait(timeout + 1.0)
+    return set(found)
