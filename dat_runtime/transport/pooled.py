@@ -329,8 +329,8 @@ class PooledTransport(ZenohTransport):
 def _tokens(session: zenoh.Session, run: str, timeout: float) -> set[int]:
     """The agents whose liveliness token a liveliness query finds within ``timeout`` seconds.
 
-    The replies go to a callback, not a channel, and the wait is this function's own: with
-    hundreds of tokens a bounded reply channel fills up while Zenoh delivers into it.
+    The replies go to a callback and the wait is bounded here, never by iterating a reply
+    channel (which can hold the query past its timeout when hundreds of tokens answer).
     """
     found: set[int] = set()
     done = threading.Event()

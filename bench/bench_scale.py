@@ -1,0 +1,442 @@
+"""Scale of the networked runtime: pooled agents (``run --agents-per-process K``) on one host.
+
+    python bench/bench_scale.py            # the whole table (several minutes)
+    python bench/bench_scale.py --quick    # fewer steps, fewer cases
+
+Every case is a real ``dat-runtime run`` over Zenoh on a random geometric graph of N agents
+(about 10 neighbours each, n = 10 stages, the paper's drop rate), its agents cut into slices of
+at most K consecutive ids (a geometric graph numbers its agents by x coordinate: the slices are
+strips).  Printed per case: agent·steps/s (the slowest process's steady steps/s × N), the main
+thread's CPU time per step of each agent process, and the resident memory of all processes of the
+run together (agents, monitor, launcher: the largest sum seen while it ran, from ``/proc``).
+
+In the same run:
+
+- the reference, N = 32 single-agent processes (K = 1), as the runtime ran before pools;
+- the bare pooled exchange of the N = 1,000 case: the same processes, the same slices, the same
+  subscriptions (each process subscribes to the keys of its agents' remote neighbours only), one
+  prediction-sized put per hosted agent per step, no algorithm, no monitor; and the run's ratio to
+  it;
+- the realtime clock at N = 1,000 with a 100 ms period: losses (neighbour messages not in by the
+  deadline, from ``summary.json``) and overruns;
+- the monitor at N = 1,000: CPU time per step, resident memory over the run (a quarter, half,
+  three quarters, the end), whether it wrote a complete results directory.
+
+Targets (issue 16): ≥ 20,000 agent·steps/s at N = 1,000 lockstep, about 10× the 32 single-agent
+processes; ≥ 0.5× the bare pooled exchange; all processes < 1.5 GB resident.  The machine's load
+(``os.getloadavg``) is printed with the figures: on a shared 2-core host they move with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from dat_runtime import config  # noqa: E402
+from dat_runtime.core.params import Params  # noqa: E402
+from dat_runtime.transport.ids import slices  # noqa: E402
+
+_AGENT = re.compile(
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread\)"
+)
+STAGES = 10
+WIRE_HEADER = 40
+
+
+def geometric(n_agents: int) -> list[str]:
+    """Overrides of a connected geometric graph of ``n_agents`` with about 10 neighbours each."""
+    radius = min(1.5, math.sqrt(10.0 / (math.pi * n_agents)))
+    while True:
+        sets = [
+            f"graph={{kind='geometric', agents={n_agents}, radius={radius:.4f}, seed=2}}",
+            f"algorithm.stages={STAGES}",
+            "algorithm.epsilon=0.02",
+            "algorithm.allow_inadmissible=true",
+            "reference.initial={kind='uniform', low=0.0, high=10.0, seed=7}",
+            "reference.input={kind='zero'}",
+        ]
+        try:
+            config.resolve(config.load(None, sets))
+            return sets
+        except Exception:  # disconnected: a slightly larger radius
+            radius *= 1.15
+
+
+def params_of(sets: list[str]) -> Params:
+    return config.resolve(config.load(None, sets))
+
+
+# -- /proc sampling ------------------------------------------------------------------------------
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            continue
+        out.extend(int(k) for k in kids)
+        todo.extend(int(k) for k in kids)
+    return out
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _cpu_s(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    except OSError:
+        return []
+
+
+@dataclass
+class Samples:
+    """What a sampler thread saw of a run's processes, every ``every`` seconds."""
+
+    total_rss_mb: float = 0.0  # the largest sum over all processes
+    monitor_rss: list[tuple[float, float]] = field(default_factory=list)  # (t, MB)
+    monitor_cpu_s: float = float("nan")  # the last seen
+    monitor_cpu_running_s: float = float("nan")  # the last seen while agent processes ran
+    agents_cpu_s: dict[int, float] = field(default_factory=dict)
+
+
+def sample(root: int, done: threading.Event, into: Samples, every: float = 0.5) -> None:
+    t0 = time.monotonic()
+    while not done.wait(every):
+        pids = [root, *_descendants(root)]
+        into.total_rss_mb = max(into.total_rss_mb, sum(_rss_mb(p) for p in pids))
+        argvs = {p: _cmdline(p) for p in pids}
+        agents = [p for p, a in argvs.items() if "agent" in a and "dat_runtime" in a]
+        for p in agents:
+            into.agents_cpu_s[p] = _cpu_s(p)
+        for p, argv in argvs.items():
+            if "monitor" in argv and "dat_runtime" in argv:
+                into.monitor_rss.append((time.monotonic() - t0, _rss_mb(p)))
+                into.monitor_cpu_s = _cpu_s(p)
+                if agents:
+                    into.monitor_cpu_running_s = into.monitor_cpu_s
+
+
+# -- one run -------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    n_agents: int
+    k: int
+    processes: int
+    steps_per_s: float  # the slowest process's
+    cpu_us_per_step: list[float]  # per process, main thread
+    samples: Samples
+    summary: dict
+    elapsed_s: float
+
+    @property
+    def agent_steps_per_s(self) -> float:
+        return self.steps_per_s * self.n_agents
+
+
+def run_case(
+    n_agents: int, k: int, steps: int, clock: str = "lockstep", period_ms: float = 100.0
+) -> RunResult:
+    sets = geometric(n_agents)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r"
+        cmd = [sys.executable, "-m", "dat_runtime", "run", "--steps", str(steps), "--seed", "3"]
+        cmd += ["--agents-per-process", str(k), "--clock", clock, "--out", str(out)]
+        if clock == "realtime":
+            cmd += ["--period-ms", str(period_ms)]
+        for s in [*sets, "runtime.ready_timeout_s=300"]:
+            cmd += ["--set", s]
+        t0 = time.monotonic()
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        samples, done = Samples(), threading.Event()
+        thread = threading.Thread(target=sample, args=(proc.pid, done, samples), daemon=True)
+        thread.start()
+        try:
+            _, stderr = proc.communicate(timeout=1800)
+        finally:
+            done.set()
+            thread.join()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        elapsed = time.monotonic() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"run N={n_agents} K={k} failed:\n{stderr[-3000:]}")
+        summary = json.loads((out / "summary.json").read_text())
+    rows = [m.groups() for m in _AGENT.finditer(stderr)]
+    processes = len(slices(n_agents, k))
+    if len(rows) != processes:
+        raise RuntimeError(f"expected {processes} agent process reports:\n{stderr[-3000:]}")
+    return RunResult(
+        n_agents,
+        k,
+        processes,
+        min(float(r[2]) for r in rows),
+        [float(r[3]) for r in rows],
+        samples,
+        summary,
+        elapsed,
+    )
+
+
+# -- the bare pooled exchange --------------------------------------------------------------------
+
+
+def _worker(spec: dict) -> None:
+    """One process of the bare exchange: its agents' puts, its remote neighbours' keys."""
+    import struct
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("listen/endpoints", json.dumps([spec["listen"]]))
+    conf.insert_json5("connect/endpoints", json.dumps(spec["connect"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    mine, remote, steps = spec["ids"], spec["remote"], spec["steps"]
+    heard: dict[int, set[int]] = {}
+    cond = threading.Condition()
+
+    def on(j: int):
+        def cb(sample: zenoh.Sample) -> None:
+            step = struct.unpack_from("<Q", sample.payload.to_bytes(), 24)[0]
+            with cond:
+                heard.setdefault(step, set()).add(j)
+                if len(heard[step]) >= len(remote):
+                    cond.notify()
+
+        return cb
+
+    subs = [session.declare_subscriber(f"bench/agent/{j}/predicted", on(j)) for j in remote]
+    block = zenoh.CongestionControl.BLOCK
+    pubs = [
+        session.declare_publisher(f"bench/agent/{i}/predicted", congestion_control=block)
+        for i in mine
+    ]
+    body = struct.pack(f"<{STAGES}d", *([0.5] * STAGES))
+
+    def put(m: int) -> None:
+        for i, pub in zip(mine, pubs, strict=True):
+            hdr = struct.pack("<4sBBHIIQQII", b"DATR", 1, 1, 0, i, STAGES, 0, m, STAGES, 0)
+            pub.put(hdr + body)
+
+    t0 = cpu0 = None
+    warm = min(50, steps // 5)
+    for m in range(steps):
+        if m == warm:
+            t0, cpu0 = time.perf_counter(), time.thread_time()
+        put(m)
+        waited = 0.0
+        while True:
+            with cond:
+                ok = cond.wait_for(lambda m=m: len(heard.get(m, ())) >= len(remote), timeout=0.5)
+                heard.pop(m - 3, None)
+            if ok:
+                break
+            # a put made before a remote subscriber existed is lost: the last two steps are put
+            # again (only while the exchange starts; receivers count each sender once per step)
+            waited += 0.5
+            if waited > 30:
+                raise SystemExit(f"step {m}: remote neighbours silent")
+            if m > 0:
+                put(m - 1)
+            put(m)
+    dt, cpu = time.perf_counter() - t0, time.thread_time() - cpu0
+    print(json.dumps({"steps_per_s": (steps - warm) / dt, "cpu_us": 1e6 * cpu / (steps - warm)}))
+    sys.stdout.flush()
+    time.sleep(1.0)  # the others may still need this process's last puts
+    for e in [*subs, *pubs]:
+        e.undeclare()
+    session.close()
+
+
+def bare_pooled(n_agents: int, k: int, steps: int) -> tuple[float, list[float]]:
+    """(the slowest process's steps/s, main-thread CPU µs per step of each) of the bare
+    exchange over the slices and subscriptions of ``run --agents-per-process k``."""
+    from dat_runtime.testing import free_tcp_ports, loopback
+
+    params = params_of(geometric(n_agents))
+    hosts = slices(n_agents, k)
+    host_of = {j: p for p, ids in enumerate(hosts) for j in ids}
+    ports = free_tcp_ports(len(hosts))
+    procs = []
+    try:
+        for p, ids in enumerate(hosts):
+            near = {j for i in ids for j, _ in params.neighbours(i)} - set(ids)
+            lower = sorted({host_of[j] for j in near if host_of[j] < p})
+            spec = {
+                "ids": list(ids),
+                "remote": sorted(near),
+                "steps": steps,
+                "listen": loopback(ports[p]),
+                "connect": [loopback(ports[q]) for q in lower],
+            }
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, __file__, "--worker", json.dumps(spec)],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        results = []
+        for proc in procs:
+            out, err = proc.communicate(timeout=900)
+            if proc.returncode != 0:
+                raise RuntimeError(f"bare exchange worker failed:\n{err[-2000:]}")
+            results.append(json.loads(out.strip().splitlines()[-1]))
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return min(r["steps_per_s"] for r in results), [r["cpu_us"] for r in results]
+
+
+# -- what the wire carries -----------------------------------------------------------------------
+
+
+def wire_bytes_per_agent_step(n_agents: int, k: int, telemetry_every: int = 50) -> dict:
+    """Bytes put on the network per agent·step, from the payload sizes: a prediction (40 + 8n)
+    to each other process hosting a neighbour, a telemetry batch (40 + 8(B(n + 2) + 5 + 3d)) to
+    the monitor every B steps."""
+    params = params_of(geometric(n_agents))
+    hosts = slices(n_agents, k)
+    host_of = {j: p for p, ids in enumerate(hosts) for j in ids}
+    pred = WIRE_HEADER + 8 * STAGES
+    copies = 0
+    tel = 0.0
+    for i in range(n_agents):
+        nbrs = params.neighbours(i)
+        copies += len({host_of[j] for j, _ in nbrs} - {host_of[i]})
+        tel += (WIRE_HEADER + 8 * (telemetry_every * (STAGES + 2) + 5 + 3 * len(nbrs))) / (
+            telemetry_every
+        )
+    return {
+        "prediction_copies": copies / n_agents,
+        "predictions": pred * copies / n_agents,
+        "telemetry": tel / n_agents,
+        "degree": sum(len(params.neighbours(i)) for i in range(n_agents)) / n_agents,
+    }
+
+
+# -- the table -----------------------------------------------------------------------------------
+
+
+def _load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load {one:.1f}/{five:.1f} (1/5 min) on {os.cpu_count()} cores"
+
+
+def _row(r: RunResult) -> str:
+    cpu = statistics.mean(r.cpu_us_per_step)
+    per_agent = cpu / (r.n_agents / r.processes)
+    return (
+        f"N={r.n_agents:<5d} K={r.k:<4d} P={r.processes:<3d} {r.agent_steps_per_s:9.0f} "
+        f"agent·steps/s ({r.steps_per_s:6.1f} steps/s)  CPU {cpu:7.0f} µs/step/process "
+        f"({per_agent:5.1f} µs/agent·step)  RSS all {r.samples.total_rss_mb:7.0f} MB  "
+        f"[{_load()}]"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer steps and cases")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        _worker(json.loads(args.worker))
+        return
+    q = args.quick
+    steps_big = 300 if q else 1000
+    cases = [(4, 1), (4, 4), (32, 1), (32, 8), (32, 32), (100, 25), (100, 100), (1000, 250)]
+    if not q:
+        cases.insert(-1, (1000, 500))
+    print(f"start: {_load()}", flush=True)
+    results: dict[tuple[int, int], RunResult] = {}
+    for n_agents, k in cases:
+        steps = steps_big if n_agents == 1000 else (300 if q else 1000)
+        results[n_agents, k] = r = run_case(n_agents, k, steps)
+        print(_row(r), flush=True)
+    big, ref = results[1000, 250], results[32, 1]
+    bare, bare_cpu = bare_pooled(1000, 250, 300 if q else 600)
+    print(
+        f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s = "
+        f"{big.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent processes "
+        f"({ref.agent_steps_per_s:.0f}); bare pooled exchange {bare:.1f} steps/s = "
+        f"{bare * 1000:.0f} agent·steps/s (CPU {statistics.mean(bare_cpu):.0f} µs/step/process); "
+        f"run/bare = {big.steps_per_s / bare:.2f}  [{_load()}]",
+        flush=True,
+    )
+    mon = big.samples
+    rss = [m for _, m in mon.monitor_rss]
+    quarters = [rss[min(len(rss) - 1, int(f * len(rss)))] for f in (0.25, 0.5, 0.75)] + rss[-1:]
+    s = big.summary
+    ingest = mon.monitor_cpu_running_s
+    print(
+        f"monitor at N=1000 ({steps_big} steps): CPU while the agents ran "
+        f"{1e3 * ingest / steps_big:.1f} ms/step ({1e6 * ingest / (steps_big * 1000):.1f} µs per "
+        f"agent·step), CPU in all {mon.monitor_cpu_s:.0f} s (writing the results: "
+        f"{mon.monitor_cpu_s - ingest:.0f} s); RSS at "
+        f"¼ ½ ¾ end of the run {' '.join(f'{x:.0f}' for x in quarters)} MB; results complete: "
+        f"{s.get('complete')}, missing telemetry {s.get('network', {}).get('missing_telemetry')}",
+        flush=True,
+    )
+    for n_agents, k in [(1000, 250), (100, 25), (32, 1)]:
+        w = wire_bytes_per_agent_step(n_agents, k)
+        print(
+            f"wire N={n_agents} K={k}: mean degree {w['degree']:.1f}, a prediction goes to "
+            f"{w['prediction_copies']:.2f} other processes: {w['predictions']:.0f} B + telemetry "
+            f"{w['telemetry']:.0f} B per agent·step",
+            flush=True,
+        )
+    rt_steps = 150 if q else 300
+    rt = run_case(1000, 250, rt_steps, clock="realtime", period_ms=100.0)
+    per = rt.summary["network"]["per_agent"]
+    lost, late, received = sum(per["lost"]), sum(per["late"]), sum(per["received"])
+    print(
+        f"realtime N=1000 K=250 period 100 ms, {rt_steps} steps: lost {lost} of "
+        f"{lost + received} neighbour messages ({lost / max(1, lost + received):.2%}), late "
+        f"{late}; {rt.steps_per_s:.1f} steps/s; RSS all {rt.samples.total_rss_mb:.0f} MB  "
+        f"[{_load()}]",
+        flush=True,
+    )
+
+
+if __name__ == "__main__":
+    main()
