@@ -366,11 +366,14 @@ def _load() -> str:
 def _row(r: RunResult) -> str:
     cpu = statistics.mean(r.cpu_us_per_step)
     per_agent = cpu / (r.n_agents / r.processes)
+    steps = r.summary["steps"]
+    # every thread of every agent process (Zenoh's too), the last seen before each exited
+    total = 1e6 * sum(r.samples.agents_cpu_s.values()) / (steps * r.n_agents)
     return (
         f"N={r.n_agents:<5d} K={r.k:<4d} P={r.processes:<3d} {r.agent_steps_per_s:9.0f} "
-        f"agent·steps/s ({r.steps_per_s:6.1f} steps/s)  CPU {cpu:7.0f} µs/step/process "
-        f"({per_agent:5.1f} µs/agent·step)  RSS all {r.samples.total_rss_mb:7.0f} MB  "
-        f"[{_load()}]"
+        f"agent·steps/s ({r.steps_per_s:6.1f} steps/s)  main-thread CPU {cpu:7.0f} µs/step/"
+        f"process ({per_agent:5.1f} µs/agent·step), all threads {total:5.1f} µs/agent·step  "
+        f"RSS all {r.samples.total_rss_mb:7.0f} MB  [{_load()}]"
     )
 
 
