@@ -23,6 +23,7 @@ any link.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -37,6 +38,7 @@ from numpy.typing import NDArray
 
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.transport import codec, keys
+from dat_runtime.transport.base import Inbox
 from dat_runtime.transport.ids import span
 from dat_runtime.transport.neighbours import ANSWER_DEPTH, Neighbours
 from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
@@ -254,6 +256,54 @@ class PooledTransport(ZenohTransport):
     def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
         """Not for a pool: telemetry is per hosted agent (:meth:`publish_telemetry_of`)."""
         raise TransportError("a pool publishes telemetry per agent (publish_telemetry_of)")
+
+    def collect(self, step: int, deadline: float | None = None) -> Inbox:
+        """Remote neighbours' step-``step`` predictions (lockstep, or realtime with a deadline):
+        :meth:`ZenohTransport.collect`'s rules, decided by the same state machine, which is
+        ticked when the last awaited message is in, on a liveliness change or an answer, and
+        otherwise at most every ``recheck`` seconds (not after every message: a tick looks at
+        every remote neighbour, and a pool has many)."""
+        if self._closed:
+            raise TransportError("collect on a closed transport")
+        rules, nb, inbox = self._rules, self._rules.nb, self._inbox
+        rules.begin(step, time.monotonic(), deadline)
+        missing = {j for j in self._neighbours if step not in nb[j].pending}
+        event, ticked = True, -math.inf
+        while True:
+            # liveliness first, then the queue: a message sent just before its sender's exit is
+            # still taken
+            self._poll_liveliness()
+            self._take_answers()
+            for _ in range(inbox.qsize()):  # one consumer: all of these are there
+                item = inbox.get_nowait()
+                if item is None:
+                    event = True
+                else:
+                    rules.message(*item, time.monotonic())
+                    if step in nb[item[0]].pending:
+                        missing.discard(item[0])
+            now = time.monotonic()
+            late = deadline is not None and now >= deadline
+            if event or late or not missing or now - ticked >= self._recheck:
+                decision = rules.tick(now, cut_off=self._cut_off())
+                self._send(decision.asks)
+                if decision.done:
+                    break
+                event, ticked = False, now
+            wait = self._recheck - (now - ticked)
+            if deadline is not None:
+                wait = min(wait, deadline - now)
+            try:  # until something arrives (or a timer may have run out)
+                item = inbox.get(timeout=max(wait, 0.0))
+            except queue.Empty:
+                continue
+            if item is None:
+                event = True
+            else:
+                rules.message(*item, time.monotonic())
+                if step in nb[item[0]].pending:
+                    missing.discard(item[0])
+        return rules.end()
 
     def collect_into(
         self,
