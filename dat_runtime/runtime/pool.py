@@ -89,7 +89,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
         session.close()
         raise
     try:
-        start, clock = _start(plan, transport, hb)  # type: ignore[arg-type]
+        start, clock = _start(plan, transport, hb)
         core = PoolCore(
             params,
             ids,
@@ -111,7 +111,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
             heartbeat=hb,
         )
         if plan.expect_monitor:
-            _wait_for_the_monitor(transport, rt, result)  # type: ignore[arg-type]
+            _wait_for_the_monitor(transport, rt, result)
         hb.done(result.steps_done)
     finally:
         transport.close()
