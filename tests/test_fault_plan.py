@@ -231,3 +231,14 @@ def test_tracking_errors_count_the_steps_until_under_the_bound() -> None:
     assert TrackingErrors(errors, bound).after(None, [0], "rejoin")["error_at_rejoin"] is None
     never = TrackingErrors(errors, 0.01).after(rejoin, [0, 1], "fault_end")
     assert never == {"error_at_fault_end": 10.0, "steps_until_under_bound": None}
+
+
+@pytest.mark.parametrize("per_process", ["2", "'auto'"])
+def test_a_plan_is_refused_for_pooled_agents(per_process: str) -> None:
+    cfg = _plan(
+        "{kind='kill-agent', agent=2, at_step=10}",
+        sets=(f"runtime.agents_per_process={per_process}",),
+    )
+    with pytest.raises(ConfigError) as err:
+        _check(cfg)
+    assert str(err.value).startswith("[[faults]]: a fault plan runs with one agent per process")

@@ -70,6 +70,11 @@ def check_plan(
     security: bool,
 ) -> None:
     """ConfigError (one line naming the fault) unless ``run`` can carry out ``cfg.faults``."""
+    if cfg.faults and cfg.runtime.agents_per_process != 1:
+        raise ConfigError(
+            "[[faults]]: a fault plan runs with one agent per process "
+            f"(runtime.agents_per_process is {cfg.runtime.agents_per_process!r})"
+        )
     kills: dict[int, int] = {}
     monitor_kills = 0
     for i, f in enumerate(cfg.faults):
