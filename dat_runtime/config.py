@@ -259,6 +259,11 @@ class RuntimeConfig(_Model):
     """Telemetry batches each agent keeps for a monitor that comes back (a bounded cache; older
     batches are dropped first).  Default: the whole run in lockstep, ``monitor_outage_s`` worth
     of batches in realtime (at most the whole run)."""
+    journal_dir: str | None = None
+    """Each agent appends every step it completes to ``agent-<i>.journal`` in this directory, which
+    outlives a killed process; a restarted agent hands its predecessor's unsent steps over to the
+    monitor.  None: the results directory under ``run``, no journal for an agent started on its
+    own; "": no journal."""
     start_at: float | None = None
     """Realtime: the common start time (Unix seconds) of agents started on their own; ``run``
     sets it for the agents it starts."""

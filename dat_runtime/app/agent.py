@@ -34,4 +34,5 @@ def agent_spec(cfg: config.Config) -> AgentSpec:
         telemetry_cache=config.telemetry_cache_batches(cfg),
         monitor_outage_s=rt.monitor_outage_s,
         kalman=rt.kalman,
+        journal_dir=rt.journal_dir or None,
     )

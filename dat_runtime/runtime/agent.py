@@ -22,7 +22,11 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
 
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
@@ -57,6 +61,7 @@ def run_agent(
     telemetry_every: int = 1,
     heartbeat: Heartbeat | NullHeartbeat = NO_HEARTBEAT,
     start: int = 0,
+    journal: Callable[[int, NDArray[np.float64]], None] | None = None,
 ) -> AgentResult:
     """Run steps ``start`` … ``steps − 1`` (or until ``stop`` is set); returns what was done.
 
@@ -64,8 +69,11 @@ def run_agent(
     second).
 
     Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
-    loop ends for any reason, so the monitor gets every step that was done.  ``start > 0``: a
-    restarted agent rejoining the run with a fresh ``core`` (``sensor`` already at ``start``).
+    loop ends for any reason, so the monitor gets every step that was done.  ``journal``: called
+    with each step m and its one-step telemetry values (its record, the counters up to m) once
+    its decision is made, before the next prediction goes out, so a step done is on disk even
+    if the process is then killed (:mod:`.agent_journal`).  ``start > 0``: a restarted agent
+    rejoining the run with a fresh ``core`` (``sensor`` already at ``start``).
     """
     done = start
     warmup = start + min(100, (steps - start) // 10)
@@ -80,6 +88,14 @@ def run_agent(
         c = transport.counters()
         links = [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
         transport.publish_telemetry(batch.first, batch.pack(total(c), links))
+
+    def note(m: int, got: Inbox) -> None:  # step m's journal record: the inbox is not counted yet
+        c = transport.counters()
+        links = [
+            (delivered[j] + (got.get(j) is not None), c[j].injected_drops, c[j].lost)
+            for j in transport.neighbours
+        ]
+        journal(m, batch.pack_last(total(c), links))
 
     def count(inbox: Inbox) -> None:
         for j, x_j in inbox.items():
@@ -112,6 +128,8 @@ def run_agent(
             add(core.x, r, core.r_est)  # x(m): u(m) is not applied yet
             got = collect(m, deadline(m))
             decide(m, got)  # eq4-1, eq4-5
+            if journal is not None:
+                note(m, got)
             advance(m)
             done, inbox = m + 1, got  # counted once the step is done
     finally:

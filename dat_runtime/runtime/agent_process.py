@@ -2,8 +2,9 @@
 
 ``dat-runtime agent`` validates the configuration and makes the :class:`AgentPlan`; the agent's
 lean second stage (:mod:`dat_runtime.runtime.agent_exec`) runs it.  This module loads no
-configuration code (pydantic), nothing of the monitor, its journal or the results: an agent
-process carries only what it runs.
+configuration code (pydantic), nothing of the monitor or the results: an agent process carries
+only what it runs.  With ``runtime.journal_dir`` it appends every step it completes to its own
+journal there (:mod:`.agent_journal`), and a restarted agent hands its predecessors' steps over.
 
 An agent opens its Zenoh session (:mod:`.session`), builds its transport, waits for its
 neighbours (and, with ``expect_monitor``, the monitor), tells the launcher it is ready and waits
@@ -23,6 +24,7 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.runtime import protocol
 from dat_runtime.runtime.agent import AgentResult, run_agent
+from dat_runtime.runtime.agent_journal import AgentJournal, hand_over_batches
 from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
 from dat_runtime.runtime.protocol import say
@@ -60,6 +62,7 @@ class AgentSpec:
     telemetry_cache: int  # batches (resolved: config.telemetry_cache_batches)
     monitor_outage_s: float
     kalman: str  # filterpy | numpy
+    journal_dir: str | None = None  # where agent-<i>.journal is appended (None: no journal)
 
     @property
     def step_bound_s(self) -> float:
@@ -142,6 +145,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         session.close()
         raise
     feed = _ExternalFeed(transport) if external else None
+    journal: AgentJournal | None = None
     try:
         start, clock = _start(plan, transport, hb)
         shim = FaultShim(
@@ -161,6 +165,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             for m in range(start):  # the simulated world went on while this agent was down
                 sensor.read(m)
                 sensor.advance(m)
+        journal = _open_journal(plan, transport, start)
         if isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
         result = run_agent(
@@ -172,12 +177,15 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             telemetry_every=rt.telemetry_every,
             start=start,
             heartbeat=hb,
+            journal=None if journal is None else journal.step,
         )
         links = {str(j): c.as_dict() for j, c in shim.counters().items()}
         if plan.expect_monitor:
             _wait_for_the_monitor(transport, rt, result)
         hb.done(result.steps_done)
     finally:
+        if journal is not None:
+            journal.close()
         transport.close()
         if feed is not None:
             ext = feed.sensor
@@ -215,6 +223,42 @@ def _start(
             hb.waiting(rt.ready_timeout_s, "the launcher's GO")
         clock = _clock(rt, protocol.wait_go() if plan.wait_go else None)
     return start, clock
+
+
+def _open_journal(plan: AgentPlan, transport: ZenohTransport, start: int) -> AgentJournal | None:
+    """Open the agent's journal (``spec.journal_dir``) for a process whose first step is
+    ``start``.  A restarted agent first hands over what its predecessors completed and the
+    monitor does not hold (as far as its last receipt says), as telemetry batches."""
+    rt = plan.spec
+    if rt.journal_dir is None:
+        return None
+    journal = AgentJournal(
+        Path(rt.journal_dir),
+        run=rt.run,
+        agent=plan.agent_id,
+        steps=rt.steps,
+        seed=rt.seed,
+        stages=plan.params.stages,
+        rejoin=plan.rejoin,
+    )
+    try:
+        if journal.segments:
+            held = transport.acknowledged(0)  # steps 0 … held − 1, by the newest receipt
+            batches = hand_over_batches(
+                journal.segments, start, lambda m: m >= held, rt.telemetry_every, plan.params.stages
+            )
+            for first, values in batches:
+                transport.publish_telemetry(first, values)
+            steps = sum(len(s.steps) for s in journal.segments)
+            say(
+                f"agent {plan.agent_id}: handed over {len(batches)} telemetry batches of the "
+                f"{steps} steps its predecessors journaled (the monitor held {held})"
+            )
+        journal.begin(start)
+    except BaseException:
+        journal.close()
+        raise
+    return journal
 
 
 def _clock(rt: AgentSpec, epoch: float | None) -> Clock:

@@ -19,123 +19,23 @@ the monitor.  Records are appended whole with ``write(2)`` on an ``O_APPEND`` de
 handed to the kernel survives the process being killed.  A crash during a write can leave a torn
 last record: it fails its length or CRC check, and the file is cut back to the last whole record
 when it is opened again.  :meth:`Journal.sync` (``fsync``) makes it survive the machine too.
+The framing is :mod:`.journal_file`'s, shared with the agents' own journals.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import struct
-import zlib
-from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-from dat_runtime.errors import ConfigError
+from dat_runtime.runtime.journal_file import START, Journal, Record, read
 
-__all__ = ["NAME", "START", "RECOVERED", "Record", "Journal", "config_digest"]
+__all__ = ["NAME", "START", "RECOVERED", "Record", "Journal", "config_digest", "read"]
 
 NAME = "telemetry.journal"
-START = 0xFFFFFFFF  # agent id of a start marker
 RECOVERED = 1  # flag: published before the journaling monitor started
-_MAGIC = b"DATJ"
-_VERSION = 1
-_HEADER = struct.Struct("<4sB3x32s")
-_FRAME = struct.Struct("<II")  # length, crc
-_META = struct.Struct("<II")  # agent, flags
 
 
 def config_digest(config: dict[str, Any]) -> bytes:
     """SHA-256 of a config (``model_dump(mode="json")``) as canonical JSON."""
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).digest()
-
-
-@dataclass(frozen=True)
-class Record:
-    agent: int
-    flags: int
-    payload: bytes
-
-
-class Journal:
-    """Open (``resume=True``: reopen and keep) or create (``resume=False``: start afresh) the
-    journal at ``path`` for the run whose config has SHA-256 ``digest``.
-
-    Raises ConfigError if ``resume`` finds a journal of another run or not a journal at all.
-    """
-
-    def __init__(self, path: Path, digest: bytes, *, resume: bool) -> None:
-        self.path = path
-        self._records: list[Record] = []
-        self.cut_bytes = 0  # a torn tail cut off on reopening
-        self._dirty = False
-        if resume and path.exists():
-            good = self._read(path, digest)
-            size = path.stat().st_size
-            if good < size:
-                self.cut_bytes = size - good
-                os.truncate(path, good)
-        else:
-            with open(path, "wb") as f:
-                f.write(_HEADER.pack(_MAGIC, _VERSION, digest))
-                f.flush()
-                os.fsync(f.fileno())
-        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
-
-    def _read(self, path: Path, digest: bytes) -> int:
-        """Load the whole records; return the offset just past the last one."""
-        data = path.read_bytes()
-        if len(data) < _HEADER.size:
-            raise ConfigError(f"{path}: too short to be a dat-runtime journal")
-        magic, version, got = _HEADER.unpack_from(data)
-        if magic != _MAGIC or version != _VERSION:
-            raise ConfigError(f"{path}: not a dat-runtime journal (version {_VERSION})")
-        if got != digest:
-            raise ConfigError(f"{path}: the journal is of a run with another config")
-        at = _HEADER.size
-        while at + _FRAME.size + _META.size <= len(data):
-            length, crc = _FRAME.unpack_from(data, at)
-            body = data[at + _FRAME.size : at + _FRAME.size + _META.size + length]
-            if len(body) != _META.size + length or zlib.crc32(body) != crc:
-                break
-            agent, flags = _META.unpack_from(body)
-            self._records.append(Record(agent, flags, body[_META.size :]))
-            at += _FRAME.size + len(body)
-        return at
-
-    def records(self) -> Iterator[Record]:
-        """The records found when the journal was reopened, in order."""
-        return iter(self._records)
-
-    def append(self, records: list[Record]) -> None:
-        """Append ``records``, each whole, in one write."""
-        if not records:
-            return
-        parts = []
-        for rec in records:
-            body = _META.pack(rec.agent, rec.flags) + rec.payload
-            parts.append(_FRAME.pack(len(rec.payload), zlib.crc32(body)) + body)
-        buf = memoryview(b"".join(parts))
-        while buf:
-            buf = buf[os.write(self._fd, buf) :]
-        self._dirty = True
-
-    def sync(self) -> None:
-        """fsync what was appended since the last sync."""
-        if self._dirty:
-            os.fsync(self._fd)
-            self._dirty = False
-
-    def close(self) -> None:
-        if self._fd >= 0:
-            self.sync()
-            os.close(self._fd)
-            self._fd = -1
-
-    def __enter__(self) -> Journal:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -111,6 +111,9 @@ def launch(
         # a lockstep agent holds while a neighbour that died is restarted (config.RuntimeConfig)
         runtime = cfg.runtime.model_copy(update={"restart_wait_s": cfg.runtime.timeout_s})
         cfg = cfg.model_copy(update={"runtime": runtime})
+    if cfg.runtime.journal_dir is None:  # each agent's journal goes with the results
+        runtime = cfg.runtime.model_copy(update={"journal_dir": str(out.resolve())})
+        cfg = cfg.model_copy(update={"runtime": runtime})
     out.mkdir(parents=True, exist_ok=True)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")

@@ -34,20 +34,27 @@ _RECEIVED, _LOST = telemetry.COUNTERS.index("received"), telemetry.COUNTERS.inde
 
 
 class _Totals:
-    """One agent's counters summed over its processes.
+    """One agent's counters summed over its processes, each step's messages counted once.
 
     Within one process the counters are cumulative and received + lost grows by exactly one per
     neighbour and step (every step collects once from every neighbour), so a batch of k steps
     from step s whose counters say received + lost = d·c was sent by a process that started at
-    step s + k − c.  Batches are grouped by that start: each group's counters are its newest
-    (the elementwise maximum), and the totals are the sum over the groups.  Exact in any arrival
-    order, and a copy of a batch changes nothing.
+    step s + k − c.  Batches are grouped by that start, and each group keeps its counters at the
+    end of each of its batches (the elementwise maximum of copies).
+
+    A restarted agent's process may report steps its predecessor had reported too (it rejoins at
+    a step the old one had done).  A step counts for the newest process that had started by it:
+    each process's counters are taken at the next process's start, from its batch that ends
+    there (a restarted agent with a journal hands one over: :mod:`.agent_journal`), or, without
+    one, from its batch ending nearest to it; a process that no later one overlaps counts up to
+    its newest batch.  Exact in any arrival order, and a copy of a batch changes nothing.
     """
 
     def __init__(self, degree: int) -> None:
         self.degree = degree
         n_links = len(telemetry.LINK_COUNTERS)
-        self.processes: dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]] = {}
+        # start -> batch end -> (counters, links) at that end
+        self.processes: dict[int, dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]]] = {}
         self._zero = (
             np.zeros(len(telemetry.COUNTERS), dtype=np.int64),
             np.zeros((degree, n_links), dtype=np.int64),
@@ -55,14 +62,29 @@ class _Totals:
 
     def take(self, step: int, k: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
         start = step + k - (counts[_RECEIVED] + counts[_LOST]) // self.degree if self.degree else 0
-        old_counts, old_links = self.processes.get(int(start), self._zero)
-        self.processes[int(start)] = (np.maximum(old_counts, counts), np.maximum(old_links, links))
+        ends = self.processes.setdefault(int(start), {})
+        old_counts, old_links = ends.get(step + k, self._zero)
+        ends[step + k] = (np.maximum(old_counts, counts), np.maximum(old_links, links))
+
+    def _counted(self) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
+        """Per process, its counters up to the next process's start (class docstring)."""
+        starts = sorted(self.processes)
+        out = []
+        nexts = [*starts[1:], None] if starts else []
+        for start, nxt in zip(starts, nexts, strict=True):
+            ends = self.processes[start]
+            if nxt is None or max(ends) <= nxt:
+                end = max(ends)
+            else:  # the exact end, or the nearest (below on a tie)
+                end = min(ends, key=lambda e: (abs(e - nxt), e))
+            out.append(ends[end])
+        return out
 
     def counts(self) -> NDArray[np.int64]:
-        return sum((c for c, _ in self.processes.values()), self._zero[0])
+        return sum((c for c, _ in self._counted()), self._zero[0])
 
     def links(self) -> NDArray[np.int64]:
-        return sum((lk for _, lk in self.processes.values()), self._zero[1])
+        return sum((lk for _, lk in self._counted()), self._zero[1])
 
 
 class TraceAssembler:

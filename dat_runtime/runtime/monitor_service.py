@@ -42,7 +42,14 @@ from dat_runtime.runtime.journal import NAME as JOURNAL_NAME
 from dat_runtime.runtime.journal import RECOVERED, Journal, Record, config_digest
 from dat_runtime.runtime.journal import START as JOURNAL_START
 from dat_runtime.runtime.monitor import Live, TraceAssembler
-from dat_runtime.runtime.monitor_wire import Acks, Refill, Tally, take_payload, take_telemetry
+from dat_runtime.runtime.monitor_wire import (
+    Acks,
+    Refill,
+    Tally,
+    take_agent_journals,
+    take_payload,
+    take_telemetry,
+)
 from dat_runtime.runtime.protocol import say
 from dat_runtime.runtime.session import Network, open_session
 from dat_runtime.runtime.signals import NotedSignals, Stopped, ignore_signals
@@ -155,6 +162,7 @@ class Monitor:
             self.subscribe()
             self.loop()
             self.drain()
+            self.read_agent_journals()
         except BaseException:
             if self._view is not None:
                 self._view.stop()
@@ -365,6 +373,22 @@ class Monitor:
         self.take()
         undeclare(self._token, self._live, self._sub)
 
+    def read_agent_journals(self) -> None:
+        """Take in what the agents' journals (``runtime.journal_dir``, when this monitor can read
+        it) hold and the run still lacks: the steps of an agent killed and not restarted."""
+        where = self.rt.journal_dir
+        if not where or self.asm.done() or not Path(where).is_dir():
+            return
+        before = int(self.asm.have.sum())
+        records = take_agent_journals(
+            self.asm, Path(where), self.rt.run, self.cfg.run.seed, cfg_mod.telemetry_batch(self.cfg)
+        )
+        self.journal.append(records)
+        got = int(self.asm.have.sum()) - before
+        self.tally.from_agent_journals += got
+        if got:
+            say(f"monitor: {got} (step, agent) records taken from the agents' journals")
+
     # -- 5. write --------------------------------------------------------------------------------
 
     def write(self) -> None:
@@ -390,6 +414,7 @@ class Monitor:
                     "records_from_journal": tally.from_journal,
                     "records_recovered": tally.recovered,
                     "cache_queries": self.refill.queries,
+                    "records_from_agent_journals": tally.from_agent_journals,
                     "telemetry_cache_batches": cfg_mod.telemetry_cache_batches(self.cfg),
                 },
             },

@@ -2,6 +2,7 @@
 
 - :func:`take_payload`, :func:`take_telemetry`: one telemetry payload (from the journal) or sample
   (from the network) into the :class:`~dat_runtime.runtime.monitor.TraceAssembler`;
+  :func:`take_agent_journals`: after the run, what the agents' own journals hold and it lacks;
 - :class:`Acks`: the receipts, per agent the steps the journal holds (the agents wait for them
   before they exit);
 - :class:`Refill`: asking an agent's telemetry cache again for a hole in its steps.
@@ -12,17 +13,33 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from dat_runtime.errors import CodecError, ConfigError
+from dat_runtime.runtime.agent_journal import (
+    agent_digest,
+    agent_path,
+    hand_over_batches,
+    read_segments,
+)
 from dat_runtime.runtime.journal import RECOVERED, Journal, Record
+from dat_runtime.runtime.journal import read as read_journal
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.protocol import say
 from dat_runtime.transport import codec, keys
 
-__all__ = ["ACK_EVERY_S", "Acks", "Refill", "Tally", "take_payload", "take_telemetry"]
+__all__ = [
+    "ACK_EVERY_S",
+    "Acks",
+    "Refill",
+    "Tally",
+    "take_agent_journals",
+    "take_payload",
+    "take_telemetry",
+]
 
 ACK_EVERY_S = 0.2
 """The monitor's receipts go out at most this often (each is an fsync of the journal and a put per
@@ -36,6 +53,7 @@ class Tally:
     starts: int = 0  # monitor starts on this journal, this one included
     from_journal: int = 0  # (step, agent) records replayed from the journal
     recovered: int = 0  # records published before the monitor that took them in had started
+    from_agent_journals: int = 0  # (step, agent) records read from the agents' journals
 
 
 def take_payload(asm: TraceAssembler, payload: bytes, agent: int, run_id: int, steps: int) -> int:
@@ -55,6 +73,40 @@ def take_payload(asm: TraceAssembler, payload: bytes, agent: int, run_id: int, s
         asm.rejected += 1
         return 0
     return asm.add(msg.agent, msg.step, msg.values)
+
+
+def take_agent_journals(
+    asm: TraceAssembler, directory: Path, run: str, seed: int, every: int
+) -> list[Record]:
+    """After the run: take in what the agents' journals in ``directory`` hold and the assembler
+    lacks (the steps a killed agent completed and never sent, when nothing restarted it), as the
+    telemetry batches a restarted agent would hand over (:mod:`.agent_journal`); returns their
+    records for the monitor's journal.  An agent without a readable journal of this run is
+    skipped."""
+    params, steps, run_id = asm.params, asm.steps, codec.run_id(run)
+    out = []
+    for i in range(params.n_agents):
+        path = agent_path(directory, i)
+        if asm.have[:, i].sum() == steps or not path.exists():
+            continue
+        try:
+            records = read_journal(path, agent_digest(run, i, steps, seed, params.stages))
+        except (ConfigError, OSError) as err:
+            say(f"monitor: agent {i}'s journal not read: {err}")
+            continue
+        have = asm.have[:, i]
+        batches = hand_over_batches(
+            read_segments(iter(records), i),
+            None,
+            lambda m: m >= len(have) or not have[m],  # noqa: B023 (used at once)
+            every,
+            params.stages,
+        )
+        for first, values in batches:
+            payload = codec.encode(codec.Kind.TELEMETRY, run_id, i, first, params.stages, values)
+            if take_payload(asm, payload, i, run_id, steps):
+                out.append(Record(i, 0, payload))
+    return out
 
 
 def take_telemetry(

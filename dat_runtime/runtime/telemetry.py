@@ -98,6 +98,13 @@ class Recorder:
         rows[:, -2:] = self._refs
         return np.concatenate([rows.ravel(), *_tail(counters, links)])
 
+    def pack_last(
+        self, counters: LinkCounters, links: list[tuple[int, int, int]] = ()
+    ) -> NDArray[np.float64]:
+        """The payload of the newest record alone (a batch of one step)."""
+        k = len(self._refs) - 1
+        return np.concatenate([self._x[k], self._refs[k], *_tail(counters, links)])
+
     def start(self, first: int) -> None:
         """Empty the batch; its next record is step ``first``'s."""
         self._refs.clear()
