@@ -202,10 +202,15 @@ def no_children_left(out: Path) -> None:
     assert found.stdout.strip() == "", f"left running: {found.stdout}"
 
 
-def inprocess_run(params: Any, steps: int, seed: int, telemetry_every: int = 1) -> tuple[Any, list]:
+def inprocess_run(
+    params: Any, steps: int, seed: int, telemetry_every: int = 1, journal_dir: Any = None
+) -> tuple[Any, list]:
     """Every agent's loop (:func:`~dat_runtime.runtime.agent.run_agent`) behind its fault shim
     (the params' drops, latency and bursts) over the in-process transport, one lockstep thread
-    per agent; returns the monitor's assembled trace and each agent's result."""
+    per agent; returns the monitor's assembled trace and each agent's result.  ``journal_dir``:
+    each agent also keeps its journal there (:mod:`dat_runtime.runtime.agent_journal`)."""
+    from dat_runtime.runtime.agent_journal import AgentJournal
+
     asm = TraceAssembler(params, steps)
     lock = threading.Lock()
 
@@ -236,6 +241,18 @@ def inprocess_run(params: Any, steps: int, seed: int, telemetry_every: int = 1) 
             tau=params.tau,
             stages=params.stages,
         ) as t:
+            journal = None
+            if journal_dir is not None:
+                journal = AgentJournal(
+                    journal_dir,
+                    run="dat",
+                    agent=i,
+                    steps=steps,
+                    seed=seed,
+                    stages=params.stages,
+                    rejoin=False,
+                )
+                journal.begin(0)
             try:
                 results[i] = run_agent(
                     AgentCore(params, i, command=t.command),
@@ -244,9 +261,13 @@ def inprocess_run(params: Any, steps: int, seed: int, telemetry_every: int = 1) 
                     SimulatedSensor(params, i, seed),
                     steps,
                     telemetry_every=telemetry_every,
+                    journal=None if journal is None else journal.step,
                 )
             except BaseException as err:  # surfaced below
                 errors.append(err)
+            finally:
+                if journal is not None:
+                    journal.close()
 
     threads = [threading.Thread(target=agent, args=(i,)) for i in range(params.n_agents)]
     for t in threads:
