@@ -17,7 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dat_runtime import config
 from dat_runtime.core import theory
+from dat_runtime.runtime.agent_journal import Segment, agent_digest, agent_path, read_segments
+from dat_runtime.runtime.journal_file import read
+from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
 
 from .conftest import paper, stop
@@ -69,7 +73,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
         pid = agent_pid(run.pid, victim)
         assert pid is not None
-        os.kill(pid, signal.SIGKILL)
+        killed = _kill_mid_batch(pid, out, victim)
         if hold_s:
             os.kill(run.pid, signal.SIGSTOP)
             try:
@@ -98,6 +102,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # did not wait out runtime.monitor_outage_s for a receipt from step 0 on
     assert "(runtime.monitor_outage_s); exiting" not in err.text()
     rejoin = a["rejoined_at"]
+    params = paper()
     assert 0 < rejoin < steps - 300, rejoin  # it really rejoined mid-run, with room to converge
 
     assert summary["steps_recorded"] == steps
@@ -118,9 +123,20 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     assert gap.size == 0 or gap[-1] < rejoin
     if clock == "realtime":  # the clock went on while it restarted
         assert gap.size > 0
+    # nothing lost on SIGKILL: every step the first process completed (its journal: mid-batch, so
+    # some never went out as telemetry) is in the trace, its own record below the rejoin
+    first, second = _segments(out, victim)
+    assert (first.first, first.end, second.first) == (0, killed, rejoin)
+    assert set(first.steps) == set(range(killed))
+    assert np.isfinite(x[:killed, victim]).all()
+    mine = np.array([first.steps[m][params.stages - 1] for m in range(min(killed, rejoin))])
+    np.testing.assert_array_equal(x[: len(mine), victim], mine)
+    assert "agent 2: handed over" in err.text()
+    if clock == "lockstep":  # deterministic up to the kill: the simulator's trial 0
+        sim = simulate(paper("init.x=20.0"), trials=1, steps=killed, seed=3).x[:, 0]
+        np.testing.assert_allclose(mine, sim[: len(mine), victim], atol=1e-9, rtol=0)
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
-    params = paper()
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
     r_bar = r[:, [0, 1, 3]].mean(axis=1)  # the true references: agent 2's is NaN in its gap
     r_bar[rejoin:] = r[rejoin:].mean(axis=1)
@@ -132,6 +148,34 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # (the first process's telemetry may overlap the rejoin step by one: that record is kept)
     assert error[rejoin : rejoin + 5].max() > 5 * bound
     assert error[-200:].mean() < bound
+
+
+def _segments(out: Path, agent: int) -> list[Segment]:
+    """What each process of ``agent`` journaled in the run writing ``out`` (read only)."""
+    cfg = config.from_dict(json.loads((out / "config.json").read_text()))
+    stages = cfg.algorithm.stages
+    digest = agent_digest(cfg.runtime.run, agent, cfg.run.steps, cfg.run.seed, stages)
+    return read_segments(iter(read(agent_path(out, agent), digest)), agent)
+
+
+def _kill_mid_batch(pid: int, out: Path, agent: int) -> int:
+    """SIGKILL agent ``agent`` (process ``pid``) of the run writing ``out`` while its telemetry
+    batch holds steps it has not sent: it is stopped (SIGSTOP) and its journal read, and let go
+    for a moment again while the steps it completed fill whole batches.  Returns how many steps
+    it had completed."""
+    cfg = config.from_dict(json.loads((out / "config.json").read_text()))
+    every = config.telemetry_batch(cfg)
+    for _ in range(500):
+        os.kill(pid, signal.SIGSTOP)
+        while Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "T":
+            time.sleep(0.001)
+        (seg,) = _segments(out, agent)
+        if seg.end % every:
+            os.kill(pid, signal.SIGKILL)
+            return seg.end
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(0.002)
+    raise AssertionError(f"agent {agent} was never caught mid-batch")
 
 
 def _step_of(line: str) -> int:
@@ -207,7 +251,6 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     The agents, cut off, hold; the clients reconnect; the run resumes where it stopped, the
     messages put during the outage are recovered from the neighbours, and so wherever telemetry
     reached the monitor the trace is still the simulator's."""
-    from dat_runtime.sim import simulate
 
     steps = 3000
     summary, x, reports, restart_s = _router_run(
@@ -261,7 +304,7 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
         pid = agent_pid(run.pid, victim)
         assert pid is not None
-        os.kill(pid, signal.SIGKILL)
+        killed = _kill_mid_batch(pid, out, victim)
         Lines(run.stdout)  # drained, not needed
         run.wait(timeout=400)
         err.until_closed(30)
@@ -277,4 +320,9 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
     x = trace(out, steps)["x"]
     for i in (0, 1, 3):
         assert np.isfinite(x[:, i]).all(), i
-    assert np.isnan(x[-1, victim])
+    # every step it completed is in the trace, the ones it never sent taken from its journal by
+    # the monitor after the run: the simulator's, as nothing else differed up to the kill
+    assert np.isfinite(x[:killed, victim]).all() and np.isnan(x[killed:, victim]).all()
+    assert summary["recovery"]["records_from_agent_journals"] > 0
+    sim = simulate(paper(), trials=1, steps=killed, seed=3).x[:, 0]
+    np.testing.assert_allclose(x[:killed, victim], sim[:, victim], atol=1e-9, rtol=0)
