@@ -2,6 +2,7 @@
 
     python bench/bench_run.py           # N = 4 with n = 10 and n = 100, N = 16 with n = 10
     python bench/bench_run.py --quick   # fewer steps
+    python bench/bench_run.py --journal # the agents' journals on against off, same cases
 
 For each case the bare lockstep exchange (bench/bench_exchange.py: the same number of processes
 on the same path graph, the same payload size, no algorithm) is measured first, then a real
@@ -40,7 +41,7 @@ _AGENT = re.compile(
 
 
 def run_rate(
-    n_agents: int, stages: int, steps: int, kalman: str
+    n_agents: int, stages: int, steps: int, kalman: str, sets: tuple[str, ...] = ()
 ) -> tuple[float, float, float, float]:
     """(slowest agent's steps/s, mean main-thread µs CPU per step, mean RSS MB, mean USS MB per
     agent) of one ``dat-runtime run``."""
@@ -64,6 +65,7 @@ def run_rate(
             "reference.initial=1.0",
             "--set",
             f"runtime.kalman='{kalman}'",
+            *(arg for kv in sets for arg in ("--set", kv)),
         ]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
         if res.returncode != 0:
@@ -85,8 +87,16 @@ def main() -> None:
     ap.add_argument(
         "--repeat", type=int, default=5, help="rounds of bare, numpy and filterpy per case"
     )
+    ap.add_argument(
+        "--journal",
+        action="store_true",
+        help="instead: each case with the agents' journals on (the default) and off, side by side",
+    )
     args = ap.parse_args()
     repeat = 1 if args.quick else max(1, args.repeat)
+    if args.journal:
+        journal_cost(repeat, args.quick)
+        return
     cases = [(4, 10, 3000), (4, 100, 3000), (16, 10, 1000)]
     print(
         f"{repeat} interleaved rounds per case (bare, run with each filter), medians: steps/s of "
@@ -124,6 +134,34 @@ def main() -> None:
                 paired = [r[0] / b.steps_per_s for r, b in zip(rows, bare, strict=True)]
                 listed = " ".join(f"{x:.2f}" for x in paired)
                 print(f"{'':13}{kalman} by round: {listed} (median {med(paired):.2f}×)", flush=True)
+
+
+def journal_cost(repeat: int, quick: bool) -> None:
+    """The agents' journal (runtime.journal_dir, on under ``run``) against none, in interleaved
+    rounds: the slowest agent's steps/s and the agents' main-thread CPU µs per step, medians, and
+    the CPU the journal adds per step (on − off, paired by round)."""
+    med = statistics.median
+    off = ("runtime.journal_dir=''",)
+    print(f"{repeat} interleaved rounds per case (journal off, on), medians")
+    print(f"{'case':<13}{'off: steps/s, µs/step':>24}{'on: steps/s, µs/step':>24}  journal adds")
+    for n_agents, stages, steps in [(4, 10, 3000), (4, 100, 3000)]:
+        if quick:
+            steps //= 5
+        rows: dict[str, list[tuple[float, float, float, float]]] = {"off": [], "on": []}
+        for _ in range(repeat):
+            rows["off"].append(run_rate(n_agents, stages, steps, "numpy", off))
+            rows["on"].append(run_rate(n_agents, stages, steps, "numpy"))
+        cells = [
+            f"{med(r[0] for r in v):6.0f} {med(r[1] for r in v):6.0f} µs" for v in rows.values()
+        ]
+        extra = [b[1] - a[1] for a, b in zip(rows["off"], rows["on"], strict=True)]
+        ratio = [b[0] / a[0] for a, b in zip(rows["off"], rows["on"], strict=True)]
+        print(
+            f"N={n_agents:<3d} n={stages:<4d}{cells[0]:>24}{cells[1]:>24}  "
+            f"{med(extra):+.1f} µs CPU per step (rounds {' '.join(f'{x:+.0f}' for x in extra)}), "
+            f"rate ×{med(ratio):.2f}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":
