@@ -7,7 +7,9 @@ timing assertions: the timeouts only bound how long a broken build can hang.
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import os
 import signal
 import subprocess
@@ -23,6 +25,7 @@ from dat_runtime.runtime.agent_journal import Segment, agent_digest, agent_path,
 from dat_runtime.runtime.journal_file import read
 from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop
 from .helpers import Lines, agent_pid, start, trace
@@ -270,7 +273,17 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
 
 def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -> None:
     """The same outage under the realtime clock: steps go on by the wall clock, so the messages of
-    the outage are lost, counted, and the exchange resumes after the clients reconnect."""
+    the outage are lost, counted, and the exchange resumes after the clients reconnect.
+
+    How many: a link j → i carries nothing from the router's SIGKILL until both clients are
+    connected to the new router again.  The router accepts again at most ``restart_s`` after the
+    kill (measured: to its READY line); a client retries its router with a back-off of at most
+    ``retry_period_ms``'s maximum (make_config: 1 s), so it is connected again within that long
+    after the router accepts.  Every step whose exchange falls in that outage is lost: per link,
+    lost is at least restart_s / period, and at most (restart_s + the longest retry period) /
+    period, give or take the steps in flight at either end (3), once the messages that did come
+    but after their step's deadline (``late``, a loaded machine's, not the outage's) are taken
+    off."""
     period_ms, steps = 20, 1000
     summary, x, reports, restart_s = _router_run(
         tmp_path,
@@ -279,16 +292,17 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
         150,
         realtime=True,
     )
-    print("router down", round(restart_s, 2), "s; agents", reports)
+    retry_max_s = inspect.signature(make_config).parameters["retry_period_ms"].default[1] / 1000
+    period = period_ms / 1000
+    low = math.floor(restart_s / period) - 3
+    high = math.ceil((restart_s + retry_max_s) / period) + 3
+    print(f"router down {restart_s:.2f} s: each link must lose {low}..{high}; agents", reports)
     assert summary["steps_recorded"] == steps
     for rep in reports:
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
         for link in rep["links"].values():
-            # the outage is counted as lost on every link (a clean run loses none).  Not a share
-            # of the outage's periods: a client cut off from its router holds until it is back,
-            # so fewer steps pass than periods of the outage
-            assert link["lost"] >= 1, rep
-            assert link["received"] > steps / 2, rep  # and the exchange came back
+            assert low <= link["lost"] and link["lost"] - link["late"] <= high, (low, high, rep)
+            assert link["received"] + link["lost"] == steps, rep  # every step, once
     assert np.isfinite(x[-1]).all()
 
 
