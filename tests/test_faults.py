@@ -35,7 +35,9 @@ from .helpers import Lines, agent_pid, start, trace
 # late.  Lockstep rule it checks: agent 3, the leaf beyond agent 2, is then isolated and must wait
 # for agent 2 (up to runtime.restart_wait_s), not run alone to the end of the run; otherwise the
 # restarted agent finds it finished and agents 0-1-2 track the average of their own three
-# references, not of the four.
+# references, not of the four.  The wait is set to 60 s: on a loaded machine the restart (the 2 s
+# hold, then a fresh interpreter's start) can take longer than the default wait (timeout_s, 10 s),
+# and then the leaf gives up, runs alone to the end and never sees the new process's token.
 @pytest.mark.parametrize(
     ("clock", "steps", "hold_s"),
     [("lockstep", 5000, 2.0), ("realtime", 2500, 0.0)],
@@ -45,10 +47,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     tmp_path: Path, clock: str, steps: int, hold_s: float
 ) -> None:
     """SIGKILL agent 2 of the paper example (path 0-1-2-3) once the run is under way: its
-    neighbours take it for gone and go on (lockstep: the isolated leaf, agent 3, waits for it up to
-    ``runtime.timeout_s``), the supervisor restarts it, it rejoins at the current step (lockstep:
-    its neighbours' earliest newest step; realtime: the common clock's) with fresh state and its
-    error comes back under the bound of theor:conv."""
+    neighbours take it for gone and go on (lockstep: the isolated leaf, agent 3, waits for it up
+    to ``runtime.restart_wait_s``), the supervisor restarts it, it rejoins at the current step
+    (lockstep: its neighbours' earliest newest step; realtime: the common clock's) with fresh
+    state and its error comes back under the bound of theor:conv."""
     victim = 2
     out = tmp_path / "crash"
     run = start(
@@ -67,6 +69,8 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         "2",
         "--set",
         "init.x=20.0",  # every agent starts far from the average, the restarted one too
+        "--set",
+        "runtime.restart_wait_s=60",
         "--out",
         str(out),
     )
@@ -100,6 +104,8 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # with no other neighbour, may have run on alone to the end of the run before the restart)
     assert a["neighbours_saw_gone"] >= 2
     assert a["neighbours_saw_back"] >= (2 if clock == "lockstep" else 1)
+    if clock == "lockstep":  # they held for it: none of its messages was given up on
+        assert a["neighbours_saw_lost"] == 0
     assert "survived" in stdout and "rejoined" in stdout
     # the monitor's ack covered the restarted agent's own steps (after its predecessor's gap): it
     # did not wait out runtime.monitor_outage_s for a receipt from step 0 on
