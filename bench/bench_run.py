@@ -28,6 +28,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -136,11 +138,43 @@ def main() -> None:
                 print(f"{'':13}{kalman} by round: {listed} (median {med(paired):.2f}×)", flush=True)
 
 
+def journal_write_us(stages: int, degree: int = 2, steps: int = 20_000) -> float:
+    """CPU µs (this thread) of one step's journal record as an agent writes it: the counters
+    snapshot, the one-step payload (Recorder.pack_last), its encoding and the framed write(2)."""
+    import time
+
+    from dat_runtime.runtime.agent_journal import AgentJournal
+    from dat_runtime.runtime.telemetry import Recorder
+    from dat_runtime.transport.base import LinkCounters
+
+    counters = {j: LinkCounters(received=1) for j in range(degree)}
+    order = sorted(counters)
+    batch = Recorder(stages, steps)
+    x = np.zeros(stages)
+    with tempfile.TemporaryDirectory() as tmp:
+        journal = AgentJournal(
+            Path(tmp), run="bench", agent=0, steps=steps, seed=0, stages=stages, rejoin=False
+        )
+        journal.begin(0)
+        spent = 0.0
+        for m in range(steps):
+            batch.add(x, 1.0, 1.0)
+            t0 = time.thread_time()
+            c = {j: v.copy() for j, v in counters.items()}  # what transport.counters() returns
+            journal.step(m, batch.pack_last(c, [m] * degree, order))
+            spent += time.thread_time() - t0
+        journal.close()
+    return 1e6 * spent / steps
+
+
 def journal_cost(repeat: int, quick: bool) -> None:
     """The agents' journal (runtime.journal_dir, on under ``run``) against none, in interleaved
     rounds: the slowest agent's steps/s and the agents' main-thread CPU µs per step, medians, and
-    the CPU the journal adds per step (on − off, paired by round)."""
+    the CPU the journal adds per step (on − off, paired by round); then the journal's own write,
+    timed alone in this process (a figure a loaded machine moves less)."""
     med = statistics.median
+    for stages in (10, 100):
+        print(f"one step's journal record, n = {stages}: {journal_write_us(stages):.1f} µs CPU")
     off = ("runtime.journal_dir=''",)
     print(f"{repeat} interleaved rounds per case (journal off, on), medians")
     print(f"{'case':<13}{'off: steps/s, µs/step':>24}{'on: steps/s, µs/step':>24}  journal adds")

@@ -25,6 +25,8 @@ from dat_runtime.runtime.agent_journal import Segment, agent_digest, agent_path,
 from dat_runtime.runtime.journal_file import read
 from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.inprocess import InProcessHub
+from dat_runtime.transport.shim import FaultShim
 from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop
@@ -141,9 +143,24 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     mine = np.array([first.steps[m][params.stages - 1] for m in range(min(killed, rejoin))])
     np.testing.assert_array_equal(x[: len(mine), victim], mine)
     assert "agent 2: handed over" in err.text()
+    print(f"first process completed {killed} steps, the second rejoined at {rejoin}")
     if clock == "lockstep":  # deterministic up to the kill: the simulator's trial 0
         sim = simulate(paper("init.x=20.0"), trials=1, steps=killed, seed=3).x[:, 0]
         np.testing.assert_allclose(mine, sim[: len(mine), victim], atol=1e-9, rtol=0)
+        # the steps both processes did (killed − rejoin of them) count once: on each link into
+        # the victim, the shim's drops are θ's zeros over the run's steps, a pure function of
+        # the seed
+        with FaultShim(
+            InProcessHub({victim: [1, 3], 1: [victim], 3: [victim]}).transport(victim),
+            seed=3,
+            drop_prob=dict(params.neighbours(victim)),
+            model=params.drop_model,
+        ) as shim:
+            theta = np.array([shim.theta(m) for m in range(steps)])
+        for row in summary["network"]["per_link"]:
+            if row["receiver"] == victim:
+                k = [j for j, _ in params.neighbours(victim)].index(row["sender"])
+                assert row["injected_drops"] == int((~theta[:, k]).sum()), row
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)

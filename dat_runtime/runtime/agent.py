@@ -89,13 +89,11 @@ def run_agent(
         links = [(delivered[j], c[j].injected_drops, c[j].lost) for j in transport.neighbours]
         transport.publish_telemetry(batch.first, batch.pack(total(c), links))
 
+    order = transport.neighbours
+
     def note(m: int, got: Inbox) -> None:  # step m's journal record: the inbox is not counted yet
-        c = transport.counters()
-        links = [
-            (delivered[j] + (got.get(j) is not None), c[j].injected_drops, c[j].lost)
-            for j in transport.neighbours
-        ]
-        journal(m, batch.pack_last(total(c), links))
+        used = [delivered[j] + (got.get(j) is not None) for j in order]
+        journal(m, batch.pack_last(transport.counters(), used, order))
 
     def count(inbox: Inbox) -> None:
         for j, x_j in inbox.items():

@@ -167,7 +167,7 @@ class AgentJournal:
         """Append step ``m``: ``values`` as a one-step telemetry payload's (:func:`telemetry.pack`
         of its record, with the counters up to step m)."""
         payload = codec.encode(codec.Kind.TELEMETRY, self._run_id, self._agent, m, self._n, values)
-        self._journal.append([Record(self._agent, 0, payload)])
+        self._journal.append_one(self._agent, 0, payload)
 
     def close(self) -> None:
         self._journal.close()

@@ -120,6 +120,14 @@ class Journal:
             buf = buf[os.write(self._fd, buf) :]
         self._dirty = True
 
+    def append_one(self, agent: int, flags: int, payload: bytes) -> None:
+        """Append one record (``append`` of one :class:`Record`, without building it)."""
+        body = _META.pack(agent, flags) + payload
+        buf = _FRAME.pack(len(payload), zlib.crc32(body)) + body
+        while buf:
+            buf = buf[os.write(self._fd, buf) :]
+        self._dirty = True
+
     def sync(self) -> None:
         """fsync what was appended since the last sync."""
         if self._dirty:

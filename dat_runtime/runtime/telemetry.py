@@ -20,6 +20,7 @@ payload whose count does not have this form.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,11 +100,22 @@ class Recorder:
         return np.concatenate([rows.ravel(), *_tail(counters, links)])
 
     def pack_last(
-        self, counters: LinkCounters, links: list[tuple[int, int, int]] = ()
+        self, counters: Mapping[int, LinkCounters], delivered: Sequence[int], order: Sequence[int]
     ) -> NDArray[np.float64]:
-        """The payload of the newest record alone (a batch of one step)."""
+        """The payload of the newest record alone (a batch of one step), as :meth:`pack` gives
+        it for these counters summed over the links, then (delivered, injected_drops, lost) per
+        neighbour of ``order`` (``delivered`` in the same order).  Written out for the journal,
+        which calls it at every step."""
         k = len(self._refs) - 1
-        return np.concatenate([self._x[k], self._refs[k], *_tail(counters, links)])
+        n = self._x.shape[1]
+        links = [counters[j] for j in order]
+        tail = [*self._refs[k], *[sum([getattr(c, name) for c in links]) for name in COUNTERS]]
+        for c, used in zip(links, delivered, strict=True):
+            tail += (used, c.injected_drops, c.lost)
+        out = np.empty(n + len(tail))
+        out[:n] = self._x[k]
+        out[n:] = tail
+        return out
 
     def start(self, first: int) -> None:
         """Empty the batch; its next record is step ``first``'s."""
