@@ -147,9 +147,12 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     if clock == "lockstep":  # deterministic up to the kill: the simulator's trial 0
         sim = simulate(paper("init.x=20.0"), trials=1, steps=killed, seed=3).x[:, 0]
         np.testing.assert_allclose(mine, sim[: len(mine), victim], atol=1e-9, rtol=0)
-        # the steps both processes did (killed − rejoin of them) count once: on each link into
-        # the victim, the shim's drops are θ's zeros over the run's steps, a pure function of
-        # the seed
+        # the steps both processes did (killed − rejoin of them) count once, those neither did
+        # (rejoin − killed: killed mid-step, its neighbours already past it) not at all: on each
+        # link into the victim, the shim's drops are θ's zeros over the steps counted, a pure
+        # function of the seed
+        counted = np.zeros(steps, dtype=bool)
+        counted[: min(killed, rejoin)] = counted[rejoin:] = True
         with FaultShim(
             InProcessHub({victim: [1, 3], 1: [victim], 3: [victim]}).transport(victim),
             seed=3,
@@ -160,7 +163,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         for row in summary["network"]["per_link"]:
             if row["receiver"] == victim:
                 k = [j for j, _ in params.neighbours(victim)].index(row["sender"])
-                assert row["injected_drops"] == int((~theta[:, k]).sum()), row
+                assert row["injected_drops"] == int((~theta[counted, k]).sum()), row
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)

@@ -6,8 +6,8 @@ appends each step it completes to ``agent-<i>.journal`` there (:mod:`.journal_fi
 TELEMETRY payload of that one step, K = 1, with the counters up to it) right after the step's
 decision, before its next prediction goes out.  A record handed to the kernel with ``write(2)``
 survives the process however it ends: the page cache is the kernel's.  It does not survive the
-host (power loss) unless fsynced, which the agent does not do per step (docs/runtime.md, "What an
-agent's journal survives").
+host (power loss) unless fsynced, which the agent does not do per step (docs/runtime.md, "An
+agent's journal").
 
 A restarted agent (``--rejoin``) reopens the file and hands over, before its first step, what its
 predecessors completed and the monitor lacks (:func:`hand_over_batches`), as ordinary telemetry

@@ -147,7 +147,10 @@ def agent_main(plan: AgentPlan) -> AgentResult:
     feed = _ExternalFeed(transport) if external else None
     journal: AgentJournal | None = None
     try:
+        journal = _open_journal(plan)
         start, clock = _start(plan, transport, hb)
+        if journal is not None:
+            _hand_over(plan, journal, transport, start)
         shim = FaultShim(
             transport,
             seed=rt.seed,
@@ -165,7 +168,6 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             for m in range(start):  # the simulated world went on while this agent was down
                 sensor.read(m)
                 sensor.advance(m)
-        journal = _open_journal(plan, transport, start)
         if isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
         result = run_agent(
@@ -225,40 +227,44 @@ def _start(
     return start, clock
 
 
-def _open_journal(plan: AgentPlan, transport: ZenohTransport, start: int) -> AgentJournal | None:
-    """Open the agent's journal (``spec.journal_dir``) for a process whose first step is
-    ``start``.  A restarted agent first hands over what its predecessors completed and the
-    monitor does not hold (as far as its last receipt says), as telemetry batches."""
+def _open_journal(plan: AgentPlan) -> AgentJournal | None:
+    """The agent's journal in ``spec.journal_dir`` (None: none): started afresh by a first
+    process, reopened by a restarted one (:mod:`.agent_journal`)."""
     rt = plan.spec
     if rt.journal_dir is None:
         return None
-    journal = AgentJournal(
-        Path(rt.journal_dir),
-        run=rt.run,
-        agent=plan.agent_id,
-        steps=rt.steps,
-        seed=rt.seed,
-        stages=plan.params.stages,
-        rejoin=plan.rejoin,
-    )
     try:
-        if journal.segments:
-            held = transport.acknowledged(0)  # steps 0 … held − 1, by the newest receipt
-            batches = hand_over_batches(
-                journal.segments, start, lambda m: m >= held, rt.telemetry_every, plan.params.stages
-            )
-            for first, values in batches:
-                transport.publish_telemetry(first, values)
-            steps = sum(len(s.steps) for s in journal.segments)
-            say(
-                f"agent {plan.agent_id}: handed over {len(batches)} telemetry batches of the "
-                f"{steps} steps its predecessors journaled (the monitor held {held})"
-            )
-        journal.begin(start)
-    except BaseException:
-        journal.close()
-        raise
-    return journal
+        return AgentJournal(
+            Path(rt.journal_dir),
+            run=rt.run,
+            agent=plan.agent_id,
+            steps=rt.steps,
+            seed=rt.seed,
+            stages=plan.params.stages,
+            rejoin=plan.rejoin,
+        )
+    except OSError as err:
+        raise ConfigError(f"runtime.journal_dir: {err}") from None
+
+
+def _hand_over(
+    plan: AgentPlan, journal: AgentJournal, transport: ZenohTransport, start: int
+) -> None:
+    """Before its first step ``start``: a restarted agent hands over, as telemetry batches, what
+    its predecessors journaled and the monitor does not hold as far as its last receipt says;
+    then the journal marks this process's start."""
+    if journal.segments:
+        held = transport.acknowledged(0)  # steps 0 … held − 1, by the newest receipt
+        every, stages = plan.spec.telemetry_every, plan.params.stages
+        batches = hand_over_batches(journal.segments, start, lambda m: m >= held, every, stages)
+        for first, values in batches:
+            transport.publish_telemetry(first, values)
+        steps = sum(len(s.steps) for s in journal.segments)
+        say(
+            f"agent {plan.agent_id}: handed over {len(batches)} telemetry batches of the "
+            f"{steps} steps its predecessors journaled (the monitor held {held})"
+        )
+    journal.begin(start)
 
 
 def _clock(rt: AgentSpec, epoch: float | None) -> Clock:
