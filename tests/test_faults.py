@@ -37,8 +37,9 @@ from .helpers import Lines, agent_pid, start, trace
 # late.  Lockstep rule it checks: agent 3, the leaf beyond agent 2, is then isolated and must wait
 # for agent 2 (up to runtime.restart_wait_s), not run alone to the end of the run; otherwise the
 # restarted agent finds it finished and agents 0-1-2 track the average of their own three
-# references, not of the four.  The wait is set to 60 s: on a loaded machine the restart (the 2 s
-# hold, then a fresh interpreter's start) can take longer than the default wait (timeout_s, 10 s),
+# references, not of the four.  The wait is runtime.timeout_s under --restart on-failure, and the
+# rules bound it by timeout_s in any case: set to 60 s here, because on a loaded machine the
+# restart (the 2 s hold, then a fresh interpreter's start) can take longer than the default 10 s,
 # and then the leaf gives up, runs alone to the end and never sees the new process's token.
 @pytest.mark.parametrize(
     ("clock", "steps", "hold_s"),
@@ -72,7 +73,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         "--set",
         "init.x=20.0",  # every agent starts far from the average, the restarted one too
         "--set",
-        "runtime.restart_wait_s=60",
+        "runtime.timeout_s=60",
         "--out",
         str(out),
     )
