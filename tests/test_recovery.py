@@ -146,7 +146,9 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
         )
         tally, rid = monitor_wire.Tally(), codec.run_id(run)
         end = time.monotonic() + 30
-        while asm.held()[0][0] != 0 or refill.queries < 4:  # agent 0 once, agent 1 three times
+        # agent 0 until its hole is filled (again if the answer takes longer than every_s),
+        # agent 1 its three tries
+        while asm.held()[0][0] != 0 or refill.asked(1) < 3:
             assert time.monotonic() < end, (asm.held(), refill.queries)
             refill.check(time.monotonic())
             try:
@@ -154,9 +156,12 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
             except queue.Empty:
                 continue
             monitor_wire.take_telemetry(asm, sample, rid, run, steps, time.time(), tally)
+        asked_0 = refill.asked(0)
         time.sleep(0.5)
         refill.check(time.monotonic())
-        assert refill.queries == 4  # nothing more: agent 0 has no hole, agent 1 had its tries
+        # nothing more: agent 0 has no hole, agent 1 had its tries
+        assert refill.asked(0) == asked_0 >= 1 and refill.asked(1) == 3
+        assert refill.queries == asked_0 + 3
         begin, end_ = asm.held()
         assert (begin[0], end_[0]) == (0, steps) and asm.have[:, 0].all()
         assert tally.recovered == 50  # the 5 batches of the hole (the rest were duplicates)

@@ -210,6 +210,10 @@ class Refill:
         self._next = 0.0
         self.queries = 0  # gets sent
 
+    def asked(self, agent: int) -> int:
+        """How often agent ``agent``'s cache was asked, over all its holes."""
+        return sum(n for (i, _), (n, _) in self._asked.items() if i == agent)
+
     def _on_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:  # a Zenoh thread: only queue it
             self._deliver(reply.ok)
