@@ -20,6 +20,7 @@ payload whose count does not have this form.
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -41,6 +42,7 @@ __all__ = [
 
 COUNTERS = ("received", "injected_drops", "lost", "late", "invalid")
 LINK_COUNTERS = ("delivered", "injected_drops", "lost")
+_COUNTS = operator.attrgetter(*COUNTERS)  # a link's COUNTERS, as a tuple
 
 
 def record_size(stages: int) -> int:
@@ -109,7 +111,7 @@ class Recorder:
         k = len(self._refs) - 1
         n = self._x.shape[1]
         links = [counters[j] for j in order]
-        tail = [*self._refs[k], *[sum([getattr(c, name) for c in links]) for name in COUNTERS]]
+        tail = [*self._refs[k], *map(sum, zip(*map(_COUNTS, links), strict=True))]
         for c, used in zip(links, delivered, strict=True):
             tail += (used, c.injected_drops, c.lost)
         out = np.empty(n + len(tail))
