@@ -7,7 +7,9 @@ timing assertions: the timeouts only bound how long a broken build can hang.
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,8 +19,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dat_runtime import config
 from dat_runtime.core import theory
+from dat_runtime.runtime.agent_journal import Segment, agent_digest, agent_path, read_segments
+from dat_runtime.runtime.journal_file import read
+from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.inprocess import InProcessHub
+from dat_runtime.transport.shim import FaultShim
+from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop
 from .helpers import Lines, agent_pid, start, trace
@@ -28,7 +37,10 @@ from .helpers import Lines, agent_pid, start, trace
 # late.  Lockstep rule it checks: agent 3, the leaf beyond agent 2, is then isolated and must wait
 # for agent 2 (up to runtime.restart_wait_s), not run alone to the end of the run; otherwise the
 # restarted agent finds it finished and agents 0-1-2 track the average of their own three
-# references, not of the four.
+# references, not of the four.  The wait is runtime.timeout_s under --restart on-failure, and the
+# rules bound it by timeout_s in any case: set to 60 s here, because on a loaded machine the
+# restart (the 2 s hold, then a fresh interpreter's start) can take longer than the default 10 s,
+# and then the leaf gives up, runs alone to the end and never sees the new process's token.
 @pytest.mark.parametrize(
     ("clock", "steps", "hold_s"),
     [("lockstep", 5000, 2.0), ("realtime", 2500, 0.0)],
@@ -38,10 +50,10 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     tmp_path: Path, clock: str, steps: int, hold_s: float
 ) -> None:
     """SIGKILL agent 2 of the paper example (path 0-1-2-3) once the run is under way: its
-    neighbours take it for gone and go on (lockstep: the isolated leaf, agent 3, waits for it up to
-    ``runtime.timeout_s``), the supervisor restarts it, it rejoins at the current step (lockstep:
-    its neighbours' earliest newest step; realtime: the common clock's) with fresh state and its
-    error comes back under the bound of theor:conv."""
+    neighbours take it for gone and go on (lockstep: the isolated leaf, agent 3, waits for it up
+    to ``runtime.restart_wait_s``), the supervisor restarts it, it rejoins at the current step
+    (lockstep: its neighbours' earliest newest step; realtime: the common clock's) with fresh
+    state and its error comes back under the bound of theor:conv."""
     victim = 2
     out = tmp_path / "crash"
     run = start(
@@ -60,6 +72,8 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         "2",
         "--set",
         "init.x=20.0",  # every agent starts far from the average, the restarted one too
+        "--set",
+        "runtime.timeout_s=60",
         "--out",
         str(out),
     )
@@ -69,7 +83,7 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
         pid = agent_pid(run.pid, victim)
         assert pid is not None
-        os.kill(pid, signal.SIGKILL)
+        killed = _kill_mid_batch(pid, out, victim)
         if hold_s:
             os.kill(run.pid, signal.SIGSTOP)
             try:
@@ -93,11 +107,14 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # with no other neighbour, may have run on alone to the end of the run before the restart)
     assert a["neighbours_saw_gone"] >= 2
     assert a["neighbours_saw_back"] >= (2 if clock == "lockstep" else 1)
+    if clock == "lockstep":  # they held for it: none of its messages was given up on
+        assert a["neighbours_saw_lost"] == 0
     assert "survived" in stdout and "rejoined" in stdout
     # the monitor's ack covered the restarted agent's own steps (after its predecessor's gap): it
     # did not wait out runtime.monitor_outage_s for a receipt from step 0 on
     assert "(runtime.monitor_outage_s); exiting" not in err.text()
     rejoin = a["rejoined_at"]
+    params = paper()
     assert 0 < rejoin < steps - 300, rejoin  # it really rejoined mid-run, with room to converge
 
     assert summary["steps_recorded"] == steps
@@ -118,9 +135,38 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     assert gap.size == 0 or gap[-1] < rejoin
     if clock == "realtime":  # the clock went on while it restarted
         assert gap.size > 0
+    # nothing lost on SIGKILL: every step the first process completed (its journal: mid-batch, so
+    # some never went out as telemetry) is in the trace, its own record below the rejoin
+    first, second = _segments(out, victim)
+    assert (first.first, first.end, second.first) == (0, killed, rejoin)
+    assert set(first.steps) == set(range(killed))
+    assert np.isfinite(x[:killed, victim]).all()
+    mine = np.array([first.steps[m][params.stages - 1] for m in range(min(killed, rejoin))])
+    np.testing.assert_array_equal(x[: len(mine), victim], mine)
+    assert "agent 2: handed over" in err.text()
+    print(f"first process completed {killed} steps, the second rejoined at {rejoin}")
+    if clock == "lockstep":  # deterministic up to the kill: the simulator's trial 0
+        sim = simulate(paper("init.x=20.0"), trials=1, steps=killed, seed=3).x[:, 0]
+        np.testing.assert_allclose(mine, sim[: len(mine), victim], atol=1e-9, rtol=0)
+        # the steps both processes did (killed − rejoin of them) count once, those neither did
+        # (rejoin − killed: killed mid-step, its neighbours already past it) not at all: on each
+        # link into the victim, the shim's drops are θ's zeros over the steps counted, a pure
+        # function of the seed
+        counted = np.zeros(steps, dtype=bool)
+        counted[: min(killed, rejoin)] = counted[rejoin:] = True
+        with FaultShim(
+            InProcessHub({victim: [1, 3], 1: [victim], 3: [victim]}).transport(victim),
+            seed=3,
+            drop_prob=dict(params.neighbours(victim)),
+            model=params.drop_model,
+        ) as shim:
+            theta = np.array([shim.theta(m) for m in range(steps)])
+        for row in summary["network"]["per_link"]:
+            if row["receiver"] == victim:
+                k = [j for j, _ in params.neighbours(victim)].index(row["sender"])
+                assert row["injected_drops"] == int((~theta[counted, k]).sum()), row
     # fresh state (x = 20) is far from the average; by robustness to initialisation its error
     # comes back under the bound of theor:conv
-    params = paper()
     bound = theory.bound(theory.analyse(params), params.r_star, params.stages)
     r_bar = r[:, [0, 1, 3]].mean(axis=1)  # the true references: agent 2's is NaN in its gap
     r_bar[rejoin:] = r[rejoin:].mean(axis=1)
@@ -132,6 +178,34 @@ def test_killed_agent_is_restarted_rejoins_and_converges(
     # (the first process's telemetry may overlap the rejoin step by one: that record is kept)
     assert error[rejoin : rejoin + 5].max() > 5 * bound
     assert error[-200:].mean() < bound
+
+
+def _segments(out: Path, agent: int) -> list[Segment]:
+    """What each process of ``agent`` journaled in the run writing ``out`` (read only)."""
+    cfg = config.from_dict(json.loads((out / "config.json").read_text()))
+    stages = cfg.algorithm.stages
+    digest = agent_digest(cfg.runtime.run, agent, cfg.run.steps, cfg.run.seed, stages)
+    return read_segments(iter(read(agent_path(out, agent), digest)), agent)
+
+
+def _kill_mid_batch(pid: int, out: Path, agent: int) -> int:
+    """SIGKILL agent ``agent`` (process ``pid``) of the run writing ``out`` while its telemetry
+    batch holds steps it has not sent: it is stopped (SIGSTOP) and its journal read, and let go
+    for a moment again while the steps it completed fill whole batches.  Returns how many steps
+    it had completed."""
+    cfg = config.from_dict(json.loads((out / "config.json").read_text()))
+    every = config.telemetry_batch(cfg)
+    for _ in range(500):
+        os.kill(pid, signal.SIGSTOP)
+        while Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "T":
+            time.sleep(0.001)
+        (seg,) = _segments(out, agent)
+        if seg.end % every:
+            os.kill(pid, signal.SIGKILL)
+            return seg.end
+        os.kill(pid, signal.SIGCONT)
+        time.sleep(0.002)
+    raise AssertionError(f"agent {agent} was never caught mid-batch")
 
 
 def _step_of(line: str) -> int:
@@ -207,7 +281,6 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     The agents, cut off, hold; the clients reconnect; the run resumes where it stopped, the
     messages put during the outage are recovered from the neighbours, and so wherever telemetry
     reached the monitor the trace is still the simulator's."""
-    from dat_runtime.sim import simulate
 
     steps = 3000
     summary, x, reports, restart_s = _router_run(
@@ -227,7 +300,17 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
 
 def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -> None:
     """The same outage under the realtime clock: steps go on by the wall clock, so the messages of
-    the outage are lost, counted, and the exchange resumes after the clients reconnect."""
+    the outage are lost, counted, and the exchange resumes after the clients reconnect.
+
+    How many: a link j → i carries nothing from the router's SIGKILL until both clients are
+    connected to the new router again.  The router accepts again at most ``restart_s`` after the
+    kill (measured: to its READY line); a client retries its router with a back-off of at most
+    ``retry_period_ms``'s maximum (make_config: 1 s), so it is connected again within that long
+    after the router accepts.  Every step whose exchange falls in that outage is lost: per link,
+    lost is at least restart_s / period, and at most (restart_s + the longest retry period) /
+    period, give or take the steps in flight at either end (3), once the messages that did come
+    but after their step's deadline (``late``, a loaded machine's, not the outage's) are taken
+    off."""
     period_ms, steps = 20, 1000
     summary, x, reports, restart_s = _router_run(
         tmp_path,
@@ -236,16 +319,17 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
         150,
         realtime=True,
     )
-    print("router down", round(restart_s, 2), "s; agents", reports)
+    retry_max_s = inspect.signature(make_config).parameters["retry_period_ms"].default[1] / 1000
+    period = period_ms / 1000
+    low = math.floor(restart_s / period) - 3
+    high = math.ceil((restart_s + retry_max_s) / period) + 3
+    print(f"router down {restart_s:.2f} s: each link must lose {low}..{high}; agents", reports)
     assert summary["steps_recorded"] == steps
     for rep in reports:
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
         for link in rep["links"].values():
-            # the outage is counted as lost on every link (a clean run loses none).  Not a share
-            # of the outage's periods: a client cut off from its router holds until it is back,
-            # so fewer steps pass than periods of the outage
-            assert link["lost"] >= 1, rep
-            assert link["received"] > steps / 2, rep  # and the exchange came back
+            assert low <= link["lost"] and link["lost"] - link["late"] <= high, (low, high, rep)
+            assert link["received"] + link["lost"] == steps, rep  # every step, once
     assert np.isfinite(x[-1]).all()
 
 
@@ -261,7 +345,7 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
         assert err.wait_for(lambda x: x.startswith("step "), 180), err.text()
         pid = agent_pid(run.pid, victim)
         assert pid is not None
-        os.kill(pid, signal.SIGKILL)
+        killed = _kill_mid_batch(pid, out, victim)
         Lines(run.stdout)  # drained, not needed
         run.wait(timeout=400)
         err.until_closed(30)
@@ -277,4 +361,9 @@ def test_without_restarts_a_killed_agent_stays_down_and_the_run_goes_on(tmp_path
     x = trace(out, steps)["x"]
     for i in (0, 1, 3):
         assert np.isfinite(x[:, i]).all(), i
-    assert np.isnan(x[-1, victim])
+    # every step it completed is in the trace, the ones it never sent taken from its journal by
+    # the monitor after the run: the simulator's, as nothing else differed up to the kill
+    assert np.isfinite(x[:killed, victim]).all() and np.isnan(x[killed:, victim]).all()
+    assert summary["recovery"]["records_from_agent_journals"] > 0
+    sim = simulate(paper(), trials=1, steps=killed, seed=3).x[:, 0]
+    np.testing.assert_allclose(x[:killed, victim], sim[:, victim], atol=1e-9, rtol=0)

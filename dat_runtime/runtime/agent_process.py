@@ -2,8 +2,9 @@
 
 ``dat-runtime agent`` validates the configuration and makes the :class:`AgentPlan`; the agent's
 lean second stage (:mod:`dat_runtime.runtime.agent_exec`) runs it.  This module loads no
-configuration code (pydantic), nothing of the monitor, its journal or the results: an agent
-process carries only what it runs.
+configuration code (pydantic), nothing of the monitor or the results: an agent process carries
+only what it runs.  With ``runtime.journal_dir`` it appends every step it completes to its own
+journal there (:mod:`.agent_journal`), and a restarted agent hands its predecessors' steps over.
 
 An agent opens its Zenoh session (:mod:`.session`), builds its transport, waits for its
 neighbours (and, with ``expect_monitor``, the monitor), tells the launcher it is ready and waits
@@ -23,6 +24,7 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.runtime import protocol
 from dat_runtime.runtime.agent import AgentResult, run_agent
+from dat_runtime.runtime.agent_journal import AgentJournal, hand_over_batches
 from dat_runtime.runtime.clock import Clock, Lockstep, Realtime
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
 from dat_runtime.runtime.protocol import say
@@ -60,6 +62,7 @@ class AgentSpec:
     telemetry_cache: int  # batches (resolved: config.telemetry_cache_batches)
     monitor_outage_s: float
     kalman: str  # filterpy | numpy
+    journal_dir: str | None = None  # where agent-<i>.journal is appended (None: no journal)
 
     @property
     def step_bound_s(self) -> float:
@@ -150,8 +153,12 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         session.close()
         raise
     feed = _ExternalFeed(transport) if external else None
+    journal: AgentJournal | None = None
     try:
+        journal = _open_journal(plan)
         start, clock = _start(plan, transport, hb)
+        if journal is not None:
+            _hand_over(plan, journal, transport, start)
         shim = FaultShim(
             transport,
             seed=rt.seed,
@@ -180,12 +187,15 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             telemetry_every=rt.telemetry_every,
             start=start,
             heartbeat=hb,
+            journal=None if journal is None else journal.step,
         )
         links = {str(j): c.as_dict() for j, c in shim.counters().items()}
         if plan.expect_monitor:
             _wait_for_the_monitor(transport, rt, result)
         hb.done(result.steps_done)
     finally:
+        if journal is not None:
+            journal.close()
         transport.close()
         if feed is not None:
             ext = feed.sensor
@@ -223,6 +233,46 @@ def _start(
             hb.waiting(rt.ready_timeout_s, "the launcher's GO")
         clock = _clock(rt, protocol.wait_go() if plan.wait_go else None)
     return start, clock
+
+
+def _open_journal(plan: AgentPlan) -> AgentJournal | None:
+    """The agent's journal in ``spec.journal_dir`` (None: none): started afresh by a first
+    process, reopened by a restarted one (:mod:`.agent_journal`)."""
+    rt = plan.spec
+    if rt.journal_dir is None:
+        return None
+    try:
+        return AgentJournal(
+            Path(rt.journal_dir),
+            run=rt.run,
+            agent=plan.agent_id,
+            steps=rt.steps,
+            seed=rt.seed,
+            stages=plan.params.stages,
+            rejoin=plan.rejoin,
+        )
+    except OSError as err:
+        raise ConfigError(f"runtime.journal_dir: {err}") from None
+
+
+def _hand_over(
+    plan: AgentPlan, journal: AgentJournal, transport: ZenohTransport, start: int
+) -> None:
+    """Before its first step ``start``: a restarted agent hands over, as telemetry batches, what
+    its predecessors journaled and the monitor does not hold as far as its last receipt says;
+    then the journal marks this process's start."""
+    if journal.segments:
+        held = transport.acknowledged(0)  # steps 0 … held − 1, by the newest receipt
+        every, stages = plan.spec.telemetry_every, plan.params.stages
+        batches = hand_over_batches(journal.segments, start, lambda m: m >= held, every, stages)
+        for first, values in batches:
+            transport.publish_telemetry(first, values)
+        steps = sum(len(s.steps) for s in journal.segments)
+        say(
+            f"agent {plan.agent_id}: handed over {len(batches)} telemetry batches of the "
+            f"{steps} steps its predecessors journaled (the monitor held {held})"
+        )
+    journal.begin(start)
 
 
 def _clock(rt: AgentSpec, epoch: float | None) -> Clock:
