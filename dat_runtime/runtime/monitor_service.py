@@ -292,13 +292,25 @@ class Monitor:
 
     def _over(self, now: float) -> bool:
         """Whether an incomplete run is over: every agent that was here is gone and nothing more
-        is arriving, or nothing arrived for ``idle_timeout_s``."""
+        is arriving, or nothing arrived for ``idle_timeout_s``.
+
+        A client without its router sees every agent vanish (the router restarts, this host's
+        link is down): that is not the end.  From then on the agents are waited for as at the
+        start: ``seen`` starts again empty, and the quiet time from the loss of the router, so
+        that only ``idle_timeout_s`` ends the wait until one of them is back.  (They reconnect on
+        their own, and their tokens come back a moment after this monitor's session: counted as
+        quiet, the time without the router would end the run in that moment.)"""
+        if self.seen and not self.alive and self._cut_off():
+            self.seen.clear()
+            self._last_data = now
+            return False
         quiet = now - self._last_data
-        gone = self.seen and not self.alive and quiet > GONE_QUIET_S and not self._cut_off()
-        return gone or quiet > self.idle_timeout_s
+        return bool(self.seen and not self.alive and quiet > GONE_QUIET_S) or (
+            quiet > self.idle_timeout_s
+        )
 
     def _cut_off(self) -> bool:
-        """A client without its router sees every agent vanish (a router restart): not the end."""
+        """Whether this client session has no router now."""
         return self.net.mode == "client" and not self.session.info.routers_zid()
 
     def _linger(self, signals: NotedSignals) -> None:
