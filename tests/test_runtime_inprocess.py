@@ -201,3 +201,27 @@ def test_a_first_process_that_sent_one_batch_is_told_apart() -> None:
     asm.add(0, 40, _counted_batch(40, 9, 1))  # a copy
     got = dict(zip(telemetry.COUNTERS, asm.counters[0].tolist(), strict=True))
     assert (got["received"], got["lost"]) == (19, 1)
+
+
+def test_the_monitor_records_what_it_saw_of_a_restart_in_faults() -> None:
+    """Without a launcher, ``faults`` is what the telemetry shows: agent 0's two processes (the
+    second started at step 40, after a gap), agent 1 never heard from."""
+    params = paper("algorithm.stages=3")
+    steps = 70
+    asm = TraceAssembler(params, steps)
+    for step, received, lost in [(0, 10, 0), (10, 20, 0), (20, 28, 2), (40, 10, 0), (50, 20, 0),
+                                 (60, 25, 5)]:  # fmt: skip
+        asm.add(0, step, _counted_batch(step, received, lost))
+    faults = asm.observed_faults()
+    assert faults["observed_by"] == "monitor" and faults["agent_restarts"] == 1
+    a0, a1 = faults["per_agent"][:2]
+    assert a0 == {
+        "agent": 0,
+        "processes": [{"first_step": 0, "steps": 30}, {"first_step": 40, "steps": 30}],
+        "restarts": 1,
+        "rejoined_at": 40,
+        "finished": True,
+        "steps_missing": 10,
+    }
+    assert (a1["processes"], a1["restarts"], a1["rejoined_at"]) == ([], 0, None)
+    assert (a1["finished"], a1["steps_missing"]) == (False, steps)

@@ -64,6 +64,16 @@ class _Totals:
     def links(self) -> NDArray[np.int64]:
         return sum((lk for _, lk in self.processes.values()), self._zero[1])
 
+    def runs(self) -> list[tuple[int, int]]:
+        """The agent's processes seen, in order: (first step, steps reported by its newest batch).
+        An agent without neighbours has no counters to tell its processes apart: one."""
+        if not self.degree:
+            return [(0, 0)] if self.processes else []
+        return [
+            (start, int(counts[_RECEIVED] + counts[_LOST]) // self.degree)
+            for start, (counts, _) in sorted(self.processes.items())
+        ]
+
 
 class TraceAssembler:
     def __init__(self, params: Params, steps: int) -> None:
@@ -186,6 +196,38 @@ class TraceAssembler:
             float(self._ratio_n * np.linalg.norm(r - r_bar)),
         )
 
+    def observed_faults(self) -> dict[str, Any]:
+        """What the telemetry shows of the agents' processes: ``summary.json``'s ``faults`` when
+        no launcher writes its own (a deployment whose engine restarts the agents).
+
+        A new process of an agent is told from its counters (:class:`_Totals`): each process
+        counts from zero, so its batches name the step it started at.  Per agent: its processes
+        (first step, steps reported), ``restarts`` (processes after the first), ``rejoined_at``
+        (the last one's first step, after a restart), ``finished`` (its last step is in) and
+        ``steps_missing`` (steps of the run with no telemetry from it: the steps it was down, or
+        lost).  A process killed before its first batch went out leaves no trace here.
+        """
+        last = self.steps - 1
+        per_agent = []
+        for i in range(self.params.n_agents):
+            runs = self._totals[i].runs()
+            held = int(self.have[:, i].sum())
+            per_agent.append(
+                {
+                    "agent": i,
+                    "processes": [{"first_step": s, "steps": k} for s, k in runs],
+                    "restarts": max(0, len(runs) - 1),
+                    "rejoined_at": runs[-1][0] if len(runs) > 1 else None,
+                    "finished": bool(last < len(self.have) and self.have[last, i]),
+                    "steps_missing": self.steps - held,
+                }
+            )
+        return {
+            "observed_by": "monitor",
+            "agent_restarts": sum(a["restarts"] for a in per_agent),
+            "per_agent": per_agent,
+        }
+
     def missing(self) -> int:
         """(step, agent) records of the whole run not received (yet)."""
         return self.steps * self.params.n_agents - int(self.have.sum())
@@ -242,6 +284,8 @@ class TraceAssembler:
                 "rejected_telemetry": self.rejected,
                 "duplicate_telemetry": self.duplicates,
             },
+            # a launcher replaces this with its own record of the processes it supervised
+            "faults": self.observed_faults(),
         }
         st = self.stages[:upto]
         results.write(
