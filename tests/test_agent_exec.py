@@ -154,3 +154,33 @@ def test_a_bad_configuration_is_refused_before_the_hand_over() -> None:
     res = cli("agent", "--id", "7", timeout=60)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == ["error: --id 7: the graph has agents 0..3"]
+
+
+@pytest.mark.parametrize(
+    ("clock", "start_at", "wait_go", "rejoin", "expect"),
+    [
+        ("realtime", 1000.0, False, False, True),  # started after the common start: a restart
+        ("realtime", 1000.0, False, True, True),  # told already
+        ("realtime", 1001.0, False, False, False),  # before it: the run's first start
+        ("realtime", None, False, False, False),  # the launcher's GO will say when
+        ("realtime", 1000.0, True, False, False),  # a launched agent: the GO says, or --rejoin
+        ("lockstep", 1000.0, False, False, False),  # no common time to tell a restart by
+    ],
+)
+def test_a_realtime_agent_started_after_the_common_start_joins_the_run_under_way(
+    clock: str, start_at: float | None, wait_go: bool, rejoin: bool, expect: bool, capsys
+) -> None:
+    """What a container engine's restart policy restarts (the same command, the same
+    environment) learns from the run's common start time that it is a restart."""
+    sets = [f"runtime.clock='{clock}'"]
+    if start_at is not None:
+        sets.append(f"runtime.start_at={start_at}")
+    cfg = config.load(None, sets)
+    plan = AgentPlan(
+        agent_spec(cfg), config.resolve(cfg), 1, Network(), wait_go=wait_go, rejoin=rejoin
+    )
+    got = agent_exec.joining_late(plan, now=1000.5)
+    assert got.rejoin is expect
+    assert (got is plan) is (expect == rejoin)  # nothing else changes
+    said = capsys.readouterr().err
+    assert ("joining it under way" in said) is (expect and not rejoin)

@@ -13,23 +13,31 @@ of its memory and do nothing after the start.  Nothing is forked (never fork aft
 loaded: docs/runtime.md, "Platform facts"; here Zenoh is not even loaded yet when the first stage
 execs).
 
+A realtime agent started after the run's common start time (``runtime.start_at``) joins the run
+under way (:func:`joining_late`), as ``--rejoin`` asks: it is a process started again by a
+container engine's restart policy, a pod's kubelet or a person, none of which can pass ``--rejoin``
+to the restart only, and the steps before the clock's are over for it either way.
+
 Exit codes are those of ``dat-runtime``: 0 done, 2 an error (one line on stderr), 143 SIGTERM or
 SIGINT.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import signal
 import sys
 import tempfile
+import time
 
 from dat_runtime.errors import DatError
 from dat_runtime.runtime.agent_process import AgentPlan, agent_main
+from dat_runtime.runtime.protocol import say
 from dat_runtime.runtime.signals import Stopped, on_signals
 
-__all__ = ["PLAN_ENV", "exec_agent", "read_plan", "second_stage", "write_plan"]
+__all__ = ["PLAN_ENV", "exec_agent", "joining_late", "read_plan", "second_stage", "write_plan"]
 
 PLAN_ENV = "_DAT_AGENT_PLAN"
 """Where the second stage finds its plan (removed from its environment as it is read)."""
@@ -97,6 +105,26 @@ def read_plan() -> AgentPlan:
     return plan
 
 
+def joining_late(plan: AgentPlan, now: float | None = None) -> AgentPlan:
+    """``plan`` with ``rejoin`` set if it is a realtime agent's and the run's common start time
+    has passed (``now``: ``time.time()``); otherwise ``plan`` itself.  An agent that waits for
+    the launcher's ``GO`` is given its start time there (and ``--rejoin`` when restarted).  Under
+    the lockstep clock there is no common time to tell a restart by: an agent rejoins only when
+    told (``--rejoin``).
+    """
+    spec = plan.spec
+    if plan.rejoin or plan.wait_go or spec.clock != "realtime" or spec.start_at is None:
+        return plan
+    late = (time.time() if now is None else now) - spec.start_at
+    if late < 0:
+        return plan
+    say(
+        f"agent {plan.agent_id}: the run started {late:.1f} s ago (runtime.start_at): "
+        "joining it under way"
+    )
+    return dataclasses.replace(plan, rejoin=True)
+
+
 def _run(plan: AgentPlan) -> int:
     """Run the agent; returns the exit code."""
     from dat_runtime.runtime.agent import memory_mb
@@ -104,7 +132,7 @@ def _run(plan: AgentPlan) -> int:
     try:
         on_signals(die_with_parent=plan.announce)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)
-        res = agent_main(plan)
+        res = agent_main(joining_late(plan))
     except Stopped:
         return 143
     except DatError as err:
