@@ -31,6 +31,7 @@ import pytest
 
 from dat_runtime import config
 from dat_runtime.sim import simulate
+from dat_runtime.transport.neighbours import ANSWER_DEPTH
 from tests.conftest import paper, wait_for
 from tests.containers import (  # noqa: F401  (fixtures)
     ROOT,
@@ -197,6 +198,135 @@ def _pid1(p: Project, service: str) -> int:
     return int(p.inspect(service)["State"]["Pid"])
 
 
+def _beat(p: Project, service: str) -> dict:
+    """The service's heartbeat file ({} while it has none, or its container is not running)."""
+    res = p.engine.podman("exec", p.container(service), "cat", "/tmp/dat-heartbeat.json",
+                          check=False)  # fmt: skip
+    try:
+        return json.loads(res.stdout) if res.returncode == 0 else {}
+    except ValueError:  # caught between two writes of another process's file
+        return {}
+
+
+def _running_step(p: Project, service: str) -> int:
+    """The step the service's loop is at (−1 before its loop runs)."""
+    beat = _beat(p, service)
+    return int(beat["step"]) if beat.get("phase") == "running" and beat.get("step") else -1
+
+
+def _all_exit_0(p: Project, services: list[str], timeout: float) -> None:
+    wait_for(lambda: all(_exited(p, s) for s in services), timeout, "the run's end", 2.0)
+    for s in services:
+        code = p.inspect(s)["State"]["ExitCode"]
+        assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
+
+
+def _realtime(steps: int, period_ms: int, lead_s: float = 45.0) -> list[str]:
+    """DAT_RUN_SET of a realtime run whose common start is ``lead_s`` from now (every container
+    started and waiting by then, on a loaded machine)."""
+    return [f"run.steps={steps}", "runtime.clock='realtime'", f"runtime.period_ms={period_ms}",
+            f"runtime.start_at={time.time() + lead_s}"]  # fmt: skip
+
+
+AGENTS = [s for s in SERVICES if s.startswith("agent")]
+
+
+def test_a_crashed_agent_container_is_restarted_by_its_policy_and_rejoins(
+    project: Project, tmp_path: Path
+) -> None:
+    """Under the realtime clock with ``DAT_AGENT_RESTART=on-failure``: agent 2's PID 1 is
+    SIGKILLed from the host mid-run (a crash; ``docker kill`` would be a manual stop).  The
+    engine's restart policy starts its container again with the same command and environment;
+    the agent finds the run's common start time past and joins the run under way with fresh
+    state; every agent finishes, and the monitor's ``faults`` section records the second
+    process, the step it rejoined at and the steps missed in between."""
+    p, steps, period_ms, victim = project, 700, 100, 2
+    p.env["DAT_AGENT_RESTART"] = "on-failure"
+    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms))
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    service = f"agent-{victim}"
+    wait_for(lambda: _running_step(p, service) >= 100, 300, "agent 2 past step 100", 0.5)
+    killed_after = _running_step(p, service)
+    first_pid = _pid1(p, service)
+    os.kill(first_pid, signal.SIGKILL)
+
+    def restarted() -> bool:
+        info = p.inspect(service)
+        return info["RestartCount"] >= 1 and info["State"]["Running"]
+
+    wait_for(restarted, 120, "agent 2's container restarted by its policy", 0.5)
+    assert _pid1(p, service) != first_pid
+    # the engine's health check sees the new process (waiting for its neighbours, then running)
+    wait_for(lambda: p.health(service) == "healthy", 120, "agent 2 healthy again", 1.0)
+    _all_exit_0(p, [*AGENTS, "monitor"], 600)
+    assert p.inspect(service)["RestartCount"] == 1
+    said = p.compose("logs", service, check=False)
+    assert "joining it under way" in said.stdout + said.stderr
+    assert "rejoining at step" in said.stdout + said.stderr
+
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps_recorded"] == steps
+    x = trace(out, steps=steps)["x"]
+    faults = summary["faults"]
+    assert faults["observed_by"] == "monitor" and faults["agent_restarts"] == 1
+    a = faults["per_agent"][victim]
+    rejoin = a["rejoined_at"]
+    print(f"\nagent 2 killed after step {killed_after}, rejoined at {rejoin}: {a}")
+    assert a["restarts"] == 1 and a["finished"] is True
+    assert [q["first_step"] for q in a["processes"]] == [0, rejoin]
+    assert killed_after < rejoin < steps
+    # its first process ran at least to where it was seen before the kill; the second from its
+    # rejoin to the end; the steps between are missing, and only those
+    first, second = a["processes"]
+    assert killed_after <= first["steps"] < rejoin and second["steps"] == steps - rejoin
+    gap = np.flatnonzero(np.isnan(x[:, victim]))
+    assert a["steps_missing"] == gap.size > 0  # the clock went on while it restarted
+    assert gap[0] >= killed_after and gap[-1] < rejoin
+    for i in set(range(4)) - {victim}:  # the others: one process, every step
+        b = faults["per_agent"][i]
+        assert (b["restarts"], b["steps_missing"], b["finished"]) == (0, 0, True), b
+        assert np.isfinite(x[:, i]).all(), i
+    # every step each neighbour's message was received or lost, over both of agent 2's processes
+    net, recorded = summary["network"]["per_agent"], np.isfinite(x).sum(axis=0)
+    for i, degree in enumerate((1, 2, 2, 1)):
+        assert net["received"][i] + net["lost"][i] == degree * recorded[i], (i, net)
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
+
+
+def test_a_router_restarted_mid_run_lockstep_clients_reconnect_and_the_trace_is_the_simulators(
+    project: Project, tmp_path: Path
+) -> None:
+    """``docker compose restart router`` while a lockstep run goes: every agent and the monitor
+    lose their router for the seconds its container takes to stop and start again.  The agents
+    hold, the clients reconnect by themselves, the monitor waits for them (it does not take the
+    agents' vanished tokens for the end of the run), the run resumes where it stopped, nothing
+    is lost, and the whole trace equals ``simulate --trials 1`` with the same seed to 1e-9."""
+    p, steps, seed = project, 8000, 7
+    p.env["DAT_RUN_SET"] = json.dumps([f"run.steps={steps}", f"run.seed={seed}"])
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    wait_for(lambda: _running_step(p, "monitor") >= 1000, 300, "the monitor past step 1000", 0.5)
+    before = p.inspect("router")["State"]["StartedAt"]
+    at = _running_step(p, "monitor")
+    p.compose("restart", "--timeout", "10", "router")
+    assert p.inspect("router")["State"]["StartedAt"] != before
+    _all_exit_0(p, [*AGENTS, "monitor"], 900)
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert at < steps - 1000, "the router restarted after the run had all but ended"
+    assert summary["complete"] is True, summary["network"]
+    assert summary["network"]["per_agent"]["lost"] == [0, 0, 0, 0]  # it paused and resumed
+    got = trace(out, steps=steps)
+    sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(got["r_hat"], sim.r_hat[:, 0], atol=1e-9, rtol=0)
+    said = p.compose("logs", "monitor", check=False)
+    assert "incomplete run" not in said.stdout + said.stderr
+
+
 def test_a_frozen_agent_container_is_unhealthy_and_healthy_again_after_sigcont(
     project: Project,
 ) -> None:
@@ -358,3 +488,47 @@ def test_bad_input_in_a_container_is_one_line_and_status_2(
     assert len([line for line in lines if line.startswith("error:")]) == 1, lines
     assert lines[-1].startswith(expect), lines
     assert "Traceback" not in res.stderr
+
+
+def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_links(
+    project: Project, tmp_path: Path
+) -> None:
+    """The two sites under the realtime clock: ``docker network disconnect`` of the router from
+    site B for a few seconds mid-run, then ``docker network connect`` again (with its service
+    name, as compose had attached it).  Site B's clients (agents 2, 3, the monitor) lose the
+    router; the run finishes.  Every message of a link with an end on site B (1 ↔ 2 and 2 ↔ 3:
+    between clients, every message crosses the router) is lost while the cut lasts: at least the
+    steps of the measured outage.  Nothing else is lost: not a message between agents 0 and 1 on
+    site A, not a step of telemetry (the monitor recovers the outage's from the agents' caches).
+    """
+    p, steps, period_ms, outage_s = project, 600, 100, 5.0
+    p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
+    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms))
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    site_b, router = f"{p.name}_site-b", p.container("router")
+    wait_for(lambda: _running_step(p, "agent-0") >= 150, 300, "agent 0 past step 150", 0.5)
+    run(p.docker, "network", "disconnect", site_b, router, env=p.env)
+    cut = time.monotonic()  # from here until the connect below, site B cannot reach the router
+    try:
+        assert sorted(p.inspect("router")["NetworkSettings"]["Networks"]) == [f"{p.name}_site-a"]
+        time.sleep(outage_s)
+    finally:
+        healed = time.monotonic()
+        run(p.docker, "network", "connect", "--alias", "router", site_b, router, env=p.env)
+    _all_exit_0(p, [*AGENTS, "monitor"], 600)
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    net = summary["network"]
+    lost = {(e["receiver"], e["sender"]): e["lost"] for e in net["per_link"]}
+    outage_steps = int((healed - cut) * 1000 / period_ms)
+    print(f"\ncut for {healed - cut:.1f} s ({outage_steps} steps); lost per link {lost}")
+    assert net["missing_telemetry"] == 0 and summary["complete"] is True
+    assert lost[(0, 1)] == lost[(1, 0)] == 0
+    # a step's message is lost when it is sent and due within the cut (one step at either end
+    # may straddle it); a neighbour's answer holds its last few predictions (ANSWER_DEPTH)
+    for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
+        assert outage_steps - 2 - ANSWER_DEPTH <= lost[link] < steps / 2, (link, lost)
+    assert summary["network"]["per_agent"]["invalid"] == [0, 0, 0, 0]
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}

@@ -64,7 +64,8 @@ RESUME_WAIT_S = 5.0
 """A resumed monitor waits at most this long for the agents still running before it subscribes."""
 
 GONE_QUIET_S = 3.0
-"""Once every agent that was here is gone, the monitor ends after this long without telemetry."""
+"""Once the run has reached its end and every agent that was here is gone, the monitor ends after
+this long without telemetry."""
 
 LINGER_S = 5.0
 """A complete run's monitor repeats its last receipts this long at most, while agents remain."""
@@ -271,6 +272,7 @@ class Monitor:
         if self.rt.clock == "realtime" and self.rt.start_at is not None:
             not_before = max(now, now + self.rt.start_at - time.time())
         self._last_data = max(not_before, now + (0.0 if self.seen else self.rt.ready_timeout_s))
+        self._gone_at: float | None = None  # when the last agent's token vanished (_over)
         last_report = 0.0
         idle = False
         while not asm.done() and signals.name is None:
@@ -291,23 +293,28 @@ class Monitor:
                 last_report = now
 
     def _over(self, now: float) -> bool:
-        """Whether an incomplete run is over: every agent that was here is gone and nothing more
-        is arriving, or nothing arrived for ``idle_timeout_s``.
+        """Whether an incomplete run is over: nothing arrived for ``idle_timeout_s``, or the run
+        has reached its end (an agent sent its last step), every agent that was here is gone,
+        and nothing has arrived since the last of them went for :data:`GONE_QUIET_S`.
 
-        A client without its router sees every agent vanish (the router restarts, this host's
-        link is down): that is not the end.  From then on the agents are waited for as at the
-        start: ``seen`` starts again empty, and the quiet time from the loss of the router, so
-        that only ``idle_timeout_s`` ends the wait until one of them is back.  (They reconnect on
-        their own, and their tokens come back a moment after this monitor's session: counted as
-        quiet, the time without the router would end the run in that moment.)"""
-        if self.seen and not self.alive and self._cut_off():
+        Agents that all vanish before any of them has finished are not taken for the end
+        sooner than ``idle_timeout_s``: their tokens also vanish when this monitor's link is cut
+        and it learns so only late (at its lease, or once the link is back), and they come back
+        seconds later, after the session has caught up.  A client without its router (the router
+        restarts, this host's link is down) waits for the agents from then on as at its start:
+        ``seen`` starts again empty, and the quiet time from the loss of the router."""
+        if not (self.seen and not self.alive):
+            self._gone_at = None
+            return now - self._last_data > self.idle_timeout_s
+        if self._cut_off():
             self.seen.clear()
-            self._last_data = now
+            self._last_data, self._gone_at = now, None
             return False
-        quiet = now - self._last_data
-        return bool(self.seen and not self.alive and quiet > GONE_QUIET_S) or (
-            quiet > self.idle_timeout_s
-        )
+        if self._gone_at is None:
+            self._gone_at = now
+        quiet = now - max(self._last_data, self._gone_at)
+        ended = len(self.asm.have) == self.steps and bool(self.asm.have[-1].any())
+        return (ended and quiet > GONE_QUIET_S) or now - self._last_data > self.idle_timeout_s
 
     def _cut_off(self) -> bool:
         """Whether this client session has no router now."""
