@@ -12,8 +12,9 @@
 #   DAT_ROUTER_PORT  the router's port, published on this host                            (7447)
 #   DAT_RUN_SET      config overrides for every process: one, or a JSON list   (run.steps=2000)
 #                    e.g. DAT_RUN_SET='["run.steps=5000", "run.seed=3"]'
-#   DAT_AGENT_RESTART  the agents' restart policy: "no", or on-failure with
-#                    DAT_RUN_SET including runtime.clock='realtime' (a restarted agent rejoins)
+#   DAT_AGENT_RESTART  the agents' restart policy: "no", or on-failure with DAT_RUN_SET
+#                    including runtime.clock='realtime' and runtime.start_at (an agent restarted
+#                    after that time joins the run under way; deploy/README.md)
 # Every process must use the same config: the embedded paper example plus DAT_RUN_SET.
 
 name: dat-runtime

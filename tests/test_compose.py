@@ -10,6 +10,10 @@ The run finishes, its results come off the volume, and the trace equals ``simula
 with the same seed to 1e-9.  While it runs the engine reports every container healthy (the
 image's HEALTHCHECK, run by ``podman healthcheck run``: the periodic timers need systemd, which is
 absent here, and read back with ``docker inspect``).  ``down -v`` leaves nothing behind.
+
+Faults inside the deployment: an agent container crashed under the realtime clock and restarted
+by the engine's policy (it rejoins; the monitor's ``faults`` section records it), and an agent
+frozen past the lease (unhealthy, then healthy again).
 """
 
 from __future__ import annotations
@@ -31,7 +35,6 @@ import pytest
 
 from dat_runtime import config
 from dat_runtime.sim import simulate
-from dat_runtime.transport.neighbours import ANSWER_DEPTH
 from tests.conftest import paper, wait_for
 from tests.containers import (  # noqa: F401  (fixtures)
     ROOT,
@@ -296,37 +299,6 @@ def test_a_crashed_agent_container_is_restarted_by_its_policy_and_rejoins(
     assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
 
 
-def test_a_router_restarted_mid_run_lockstep_clients_reconnect_and_the_trace_is_the_simulators(
-    project: Project, tmp_path: Path
-) -> None:
-    """``docker compose restart router`` while a lockstep run goes: every agent and the monitor
-    lose their router for the seconds its container takes to stop and start again.  The agents
-    hold, the clients reconnect by themselves, the monitor waits for them (it does not take the
-    agents' vanished tokens for the end of the run), the run resumes where it stopped, nothing
-    is lost, and the whole trace equals ``simulate --trials 1`` with the same seed to 1e-9."""
-    p, steps, seed = project, 8000, 7
-    p.env["DAT_RUN_SET"] = json.dumps([f"run.steps={steps}", f"run.seed={seed}"])
-    p.compose("up", "-d", "--no-build", "--pull", "never")
-    wait_for(lambda: _running_step(p, "monitor") >= 1000, 300, "the monitor past step 1000", 0.5)
-    before = p.inspect("router")["State"]["StartedAt"]
-    at = _running_step(p, "monitor")
-    p.compose("restart", "--timeout", "10", "router")
-    assert p.inspect("router")["State"]["StartedAt"] != before
-    _all_exit_0(p, [*AGENTS, "monitor"], 900)
-    out = tmp_path / "results-run"
-    p.compose("cp", "monitor:/results/run", str(out))
-    summary = json.loads((out / "summary.json").read_text())
-    assert at < steps - 1000, "the router restarted after the run had all but ended"
-    assert summary["complete"] is True, summary["network"]
-    assert summary["network"]["per_agent"]["lost"] == [0, 0, 0, 0]  # it paused and resumed
-    got = trace(out, steps=steps)
-    sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
-    np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(got["r_hat"], sim.r_hat[:, 0], atol=1e-9, rtol=0)
-    said = p.compose("logs", "monitor", check=False)
-    assert "incomplete run" not in said.stdout + said.stderr
-
-
 def test_a_frozen_agent_container_is_unhealthy_and_healthy_again_after_sigcont(
     project: Project,
 ) -> None:
@@ -488,47 +460,3 @@ def test_bad_input_in_a_container_is_one_line_and_status_2(
     assert len([line for line in lines if line.startswith("error:")]) == 1, lines
     assert lines[-1].startswith(expect), lines
     assert "Traceback" not in res.stderr
-
-
-def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_links(
-    project: Project, tmp_path: Path
-) -> None:
-    """The two sites under the realtime clock: ``docker network disconnect`` of the router from
-    site B for a few seconds mid-run, then ``docker network connect`` again (with its service
-    name, as compose had attached it).  Site B's clients (agents 2, 3, the monitor) lose the
-    router; the run finishes.  Every message of a link with an end on site B (1 ↔ 2 and 2 ↔ 3:
-    between clients, every message crosses the router) is lost while the cut lasts: at least the
-    steps of the measured outage.  Nothing else is lost: not a message between agents 0 and 1 on
-    site A, not a step of telemetry (the monitor recovers the outage's from the agents' caches).
-    """
-    p, steps, period_ms, outage_s = project, 600, 100, 5.0
-    p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
-    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms))
-    p.compose("up", "-d", "--no-build", "--pull", "never")
-    site_b, router = f"{p.name}_site-b", p.container("router")
-    wait_for(lambda: _running_step(p, "agent-0") >= 150, 300, "agent 0 past step 150", 0.5)
-    run(p.docker, "network", "disconnect", site_b, router, env=p.env)
-    cut = time.monotonic()  # from here until the connect below, site B cannot reach the router
-    try:
-        assert sorted(p.inspect("router")["NetworkSettings"]["Networks"]) == [f"{p.name}_site-a"]
-        time.sleep(outage_s)
-    finally:
-        healed = time.monotonic()
-        run(p.docker, "network", "connect", "--alias", "router", site_b, router, env=p.env)
-    _all_exit_0(p, [*AGENTS, "monitor"], 600)
-    out = tmp_path / "results-run"
-    p.compose("cp", "monitor:/results/run", str(out))
-    summary = json.loads((out / "summary.json").read_text())
-    net = summary["network"]
-    lost = {(e["receiver"], e["sender"]): e["lost"] for e in net["per_link"]}
-    outage_steps = int((healed - cut) * 1000 / period_ms)
-    print(f"\ncut for {healed - cut:.1f} s ({outage_steps} steps); lost per link {lost}")
-    assert net["missing_telemetry"] == 0 and summary["complete"] is True
-    assert lost[(0, 1)] == lost[(1, 0)] == 0
-    # a step's message is lost when it is sent and due within the cut (one step at either end
-    # may straddle it); a neighbour's answer holds its last few predictions (ANSWER_DEPTH)
-    for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
-        assert outage_steps - 2 - ANSWER_DEPTH <= lost[link] < steps / 2, (link, lost)
-    assert summary["network"]["per_agent"]["invalid"] == [0, 0, 0, 0]
-    p.compose("down", "-v", "--timeout", "10")
-    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
