@@ -10,6 +10,10 @@ The run finishes, its results come off the volume, and the trace equals ``simula
 with the same seed to 1e-9.  While it runs the engine reports every container healthy (the
 image's HEALTHCHECK, run by ``podman healthcheck run``: the periodic timers need systemd, which is
 absent here, and read back with ``docker inspect``).  ``down -v`` leaves nothing behind.
+
+Faults inside the deployment: an agent container crashed under the realtime clock and restarted
+by the engine's policy (it rejoins; the monitor's ``faults`` section records it), and an agent
+frozen past the lease (unhealthy, then healthy again).
 """
 
 from __future__ import annotations
@@ -195,6 +199,104 @@ def test_a_monitor_whose_viewer_is_absent_exits_0_with_its_results(tmp_path: Pat
 
 def _pid1(p: Project, service: str) -> int:
     return int(p.inspect(service)["State"]["Pid"])
+
+
+def _beat(p: Project, service: str) -> dict:
+    """The service's heartbeat file ({} while it has none, or its container is not running)."""
+    res = p.engine.podman("exec", p.container(service), "cat", "/tmp/dat-heartbeat.json",
+                          check=False)  # fmt: skip
+    try:
+        return json.loads(res.stdout) if res.returncode == 0 else {}
+    except ValueError:  # caught between two writes of another process's file
+        return {}
+
+
+def _running_step(p: Project, service: str) -> int:
+    """The step the service's loop is at (−1 before its loop runs)."""
+    beat = _beat(p, service)
+    return int(beat["step"]) if beat.get("phase") == "running" and beat.get("step") else -1
+
+
+def _all_exit_0(p: Project, services: list[str], timeout: float) -> None:
+    wait_for(lambda: all(_exited(p, s) for s in services), timeout, "the run's end", 2.0)
+    for s in services:
+        code = p.inspect(s)["State"]["ExitCode"]
+        assert code == 0, f"{s} exited {code}:\n" + p.compose("logs", s, check=False).stdout[-3000:]
+
+
+def _realtime(steps: int, period_ms: int, lead_s: float = 45.0) -> list[str]:
+    """DAT_RUN_SET of a realtime run whose common start is ``lead_s`` from now (every container
+    started and waiting by then, on a loaded machine)."""
+    return [f"run.steps={steps}", "runtime.clock='realtime'", f"runtime.period_ms={period_ms}",
+            f"runtime.start_at={time.time() + lead_s}"]  # fmt: skip
+
+
+AGENTS = [s for s in SERVICES if s.startswith("agent")]
+
+
+def test_a_crashed_agent_container_is_restarted_by_its_policy_and_rejoins(
+    project: Project, tmp_path: Path
+) -> None:
+    """Under the realtime clock with ``DAT_AGENT_RESTART=on-failure``: agent 2's PID 1 is
+    SIGKILLed from the host mid-run (a crash; ``docker kill`` would be a manual stop).  The
+    engine's restart policy starts its container again with the same command and environment;
+    the agent finds the run's common start time past and joins the run under way with fresh
+    state; every agent finishes, and the monitor's ``faults`` section records the second
+    process, the step it rejoined at and the steps missed in between."""
+    p, steps, period_ms, victim = project, 700, 100, 2
+    p.env["DAT_AGENT_RESTART"] = "on-failure"
+    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms))
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    service = f"agent-{victim}"
+    wait_for(lambda: _running_step(p, service) >= 100, 300, "agent 2 past step 100", 0.5)
+    killed_after = _running_step(p, service)
+    first_pid = _pid1(p, service)
+    os.kill(first_pid, signal.SIGKILL)
+
+    def restarted() -> bool:
+        info = p.inspect(service)
+        return info["RestartCount"] >= 1 and info["State"]["Running"]
+
+    wait_for(restarted, 120, "agent 2's container restarted by its policy", 0.5)
+    assert _pid1(p, service) != first_pid
+    # the engine's health check sees the new process (waiting for its neighbours, then running)
+    wait_for(lambda: p.health(service) == "healthy", 120, "agent 2 healthy again", 1.0)
+    _all_exit_0(p, [*AGENTS, "monitor"], 600)
+    assert p.inspect(service)["RestartCount"] == 1
+    said = p.compose("logs", service, check=False)
+    assert "joining it under way" in said.stdout + said.stderr
+    assert "rejoining at step" in said.stdout + said.stderr
+
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps_recorded"] == steps
+    x = trace(out, steps=steps)["x"]
+    faults = summary["faults"]
+    assert faults["observed_by"] == "monitor" and faults["agent_restarts"] == 1
+    a = faults["per_agent"][victim]
+    rejoin = a["rejoined_at"]
+    print(f"\nagent 2 killed after step {killed_after}, rejoined at {rejoin}: {a}")
+    assert a["restarts"] == 1 and a["finished"] is True
+    assert [q["first_step"] for q in a["processes"]] == [0, rejoin]
+    assert killed_after < rejoin < steps
+    # its first process ran at least to where it was seen before the kill; the second from its
+    # rejoin to the end; the steps between are missing, and only those
+    first, second = a["processes"]
+    assert killed_after <= first["steps"] < rejoin and second["steps"] == steps - rejoin
+    gap = np.flatnonzero(np.isnan(x[:, victim]))
+    assert a["steps_missing"] == gap.size > 0  # the clock went on while it restarted
+    assert gap[0] >= killed_after and gap[-1] < rejoin
+    for i in set(range(4)) - {victim}:  # the others: one process, every step
+        b = faults["per_agent"][i]
+        assert (b["restarts"], b["steps_missing"], b["finished"]) == (0, 0, True), b
+        assert np.isfinite(x[:, i]).all(), i
+    # every step each neighbour's message was received or lost, over both of agent 2's processes
+    net, recorded = summary["network"]["per_agent"], np.isfinite(x).sum(axis=0)
+    for i, degree in enumerate((1, 2, 2, 1)):
+        assert net["received"][i] + net["lost"][i] == degree * recorded[i], (i, net)
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
 
 
 def test_a_frozen_agent_container_is_unhealthy_and_healthy_again_after_sigcont(
