@@ -92,8 +92,8 @@ class _Totals:
         if not self.degree:
             return [(0, 0)] if self.processes else []
         return [
-            (start, int(counts[_RECEIVED] + counts[_LOST]) // self.degree)
-            for start, (counts, _) in sorted(self.processes.items())
+            (start, int(ends[max(ends)][0][[_RECEIVED, _LOST]].sum()) // self.degree)
+            for start, ends in sorted(self.processes.items())
         ]
 
 
