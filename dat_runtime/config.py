@@ -241,8 +241,10 @@ class RuntimeConfig(_Model):
     restart_wait_s: float | None = Field(None, ge=0)
     """Lockstep: a neighbour that vanished (its process ended) before the end of the run is still
     waited for this long, once, as a supervisor may restart it; meanwhile the rest of the network
-    holds, so the restarted agent rejoins a run that is still together.  None: ``timeout_s`` under
-    ``run --restart on-failure``, else 0 (a vanished neighbour is given up on at once)."""
+    holds, so the restarted agent rejoins a run that is still together.  The wait of one step is
+    also bounded by ``timeout_s`` from the start of its collect: a hold longer than ten seconds
+    raises both.  None: ``timeout_s`` under ``run --restart on-failure``, else 0 (a vanished
+    neighbour is given up on at once)."""
     ready_timeout_s: float = Field(60.0, gt=0)
     """How long an agent waits for its neighbours (and the monitor) before starting."""
     sensor: Literal["simulated", "external"] = "simulated"
