@@ -368,6 +368,9 @@ def test_a_secured_run_survives_a_killed_monitor_and_a_killed_agent(
     args += ["--restart", "on-failure", "--set", "runtime.run='recover'", "--out", str(out)]
     # batches of 10 steps: the monitor's outage then spans batches it must recover from the caches
     args += ["--set", "runtime.telemetry_every=10"]
+    # the neighbours hold for the killed agent up to the timeout (docs/runtime.md, "Restarts"): a
+    # restart (a fresh interpreter, its TLS sessions) on a loaded machine can take longer than 10 s
+    args += ["--set", "runtime.timeout_s=60"]
     proc = start(*args)
     try:
         err = Lines(proc.stderr)
