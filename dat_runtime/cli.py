@@ -499,7 +499,7 @@ def monitor(
         idle_timeout_s=s.idle_timeout,
         all_stages=s.all_stages,
         progress=_LiveLine(cfg.run.steps),
-        dashboard=None if target.kind == "off" else MonitorFeed(target),
+        dashboard=None if target.kind == "off" else MonitorFeed(target, cfg),
         resume=s.resume,
         heartbeat=s.heartbeat,
         heartbeat_s=s.heartbeat_s,

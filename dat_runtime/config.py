@@ -275,6 +275,18 @@ class SimulateConfig(_Model):
     engine: Literal["auto", "numba", "numpy"] = "auto"
 
 
+class DashboardConfig(_Model):
+    """The Rerun dashboard (docs/design.md, "The dashboard at scale")."""
+
+    aggregate_above: int = Field(64, ge=1)
+    """Past this many agents the dashboard logs aggregates (percentile bands, the worst agents,
+    a downsampled heat map) instead of entities per agent and per link."""
+    worst: int = Field(5, ge=1)
+    """How many of the worst agents (largest |x_i^n − r̄|) the aggregate view names."""
+    heat_columns: int = Field(100, ge=1)
+    """The aggregate heat map's columns: each the mean of a block of consecutive agents."""
+
+
 class Config(_Model):
     graph: GraphConfig = PathGraph(kind="path", agents=4)
     network: NetworkConfig = NetworkConfig()
@@ -284,6 +296,7 @@ class Config(_Model):
     run: RunConfig = RunConfig()
     simulate: SimulateConfig = SimulateConfig()
     runtime: RuntimeConfig = RuntimeConfig()
+    dashboard: DashboardConfig = DashboardConfig()
 
 
 # ------------------------------------------------------------------------------------- loading

@@ -35,7 +35,7 @@ from dat_runtime.core.kalman import kalman_step
 from dat_runtime.core.params import Mode, Params
 from dat_runtime.core.reference import ReferenceModel, input_table
 
-__all__ = ["Engine", "SimResult", "numba_available", "simulate"]
+__all__ = ["Engine", "SimResult", "link_deliveries", "numba_available", "simulate"]
 
 Engine = Literal["auto", "numba", "numpy"]
 
@@ -119,6 +119,23 @@ class _Bursts:
         self.bad = np.where(self.bad, u >= self.p_bg, u < self.p_gb)
         loss = np.where(self.bad, self.loss_bad, self.loss_good)
         return rng.uniform(self.k_loss, m) >= loss
+
+
+def link_deliveries(params: Params, steps: int, seed: int, trial: int = 0) -> NDArray[np.bool_]:
+    """θ of every directed link at steps 0 … steps − 1 of ``trial``: (steps, 2|E|), column e is
+    edge e's receiver edges[e, 0] hearing edges[e, 1], column |E| + e the reverse.  The draws the
+    simulator and the fault shim make (with the burst channel, without the latency's first steps,
+    which are not drops)."""
+    keys, thresh, per_link = _drop_streams(params, 1, seed, trial)
+    keys = keys.ravel()
+    bursts = _Bursts(params, 1, seed, trial) if params.burst is not None else None
+    out = np.empty((steps, 2 * len(params.edges)), dtype=bool)
+    for m in range(steps):
+        theta = drops.delivered_at(keys, thresh, m)
+        if bursts is not None:
+            theta &= bursts.kept(m)
+        out[m] = np.concatenate([theta, theta]) if per_link else theta
+    return out
 
 
 class _DeliveredLaplacian:

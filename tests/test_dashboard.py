@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dat_runtime.dashboard.sink import parse_target, read_scalars
+from dat_runtime import config
+from dat_runtime.dashboard.sink import parse_target, read_components, read_scalars, read_views
 from dat_runtime.errors import ConfigError
+from dat_runtime.sim import link_deliveries
 
 from .helpers import cli, start, trace
 
@@ -33,6 +35,79 @@ def _paper_lemma4_error(stages: int) -> float:
     step = 0.5 * np.linalg.inv(0.5 * np.eye(4) + 0.125 * lap / 2)
     x_star = np.linalg.matrix_power(step, stages) @ np.array([2.0, 1.0, 5.0, 2.0])
     return float(np.linalg.norm(x_star - 2.5))
+
+
+# what each kind of view draws: a view shows data when an entity it selects has this component
+DRAWS = {
+    "TimeSeries": "Scalars:scalars",
+    "TextLog": "TextLog:text",
+    "Tensor": "Tensor:data",
+    "Graph": "GraphNodes:node_ids",
+}
+
+
+def _selects(expression: str, origin: str, entity: str) -> bool:
+    """Rerun's query expressions: ``$origin`` substituted, a trailing ``/**`` the subtree (the
+    entity itself and below), otherwise the one entity; Rerun has no other wildcard."""
+    expr = expression.removeprefix("+").strip().replace("$origin", origin.rstrip("/"))
+    if expr.endswith("/**"):
+        base = expr[: -len("/**")]
+        return entity == base or entity.startswith(base + "/")
+    return entity == expr
+
+
+def _check_views(rrd: Path, steps: int) -> dict[str, list[str]]:
+    """Every view of the recording's blueprint selects entities holding the data it draws, on the
+    ``step`` timeline up to the end of the run (static for the graph), and the graph view's
+    bounds frame the nodes' positions.  Returns view name -> the entities it shows."""
+    views, comps = read_views(rrd), read_components(rrd)
+    assert {v["class"] for v in views} == set(DRAWS)
+    shown = {}
+    for v in views:
+        for e in v["contents"]:
+            assert not e.startswith("-") and "*" not in e.removesuffix("/**"), (v["name"], e)
+        drawn = DRAWS[v["class"]]
+        ents = [
+            p
+            for p, c in comps.items()
+            if drawn in c and any(_selects(e, v["origin"], p) for e in v["contents"])
+        ]
+        assert ents, f"the view {v['name']!r} (origin {v['origin']}) has no data"
+        for p in ents:
+            at, rows = comps[p][drawn]
+            assert rows, p
+            if v["class"] == "Graph":
+                assert at is None  # static
+            else:
+                # to the last step (a tensor: the monitor logs one every steps // 100)
+                assert at is not None and at.max() >= steps - max(1, steps // 100), (v["name"], p)
+            if v["class"] == "TimeSeries":
+                assert len(at) >= 2 and np.isfinite(np.array(rows, dtype=float)).all(), p
+        shown[v["name"]] = ents
+    (graph,) = [v for v in views if v["class"] == "Graph"]
+    (entity,) = shown[graph["name"]]
+    pos = np.array(comps[entity]["GraphNodes:positions"][1][0])
+    ids = comps[entity]["GraphNodes:node_ids"][1][0]
+    assert pos.shape == (len(ids), 2) and len(np.unique(pos, axis=0)) == len(ids)
+    (bounds,) = graph["VisualBounds2D:range"]
+    for axis, key in ((0, "x_range"), (1, "y_range")):
+        lo, hi = bounds[key]
+        assert lo <= pos[:, axis].min() and pos[:, axis].max() <= hi
+    lo, hi = bounds["x_range"]
+    assert np.ptp(pos[:, 0]) >= 0.8 * (hi - lo)  # the nodes fill the view across
+    radius = float(np.max(comps[entity]["GraphNodes:radii"][1][0]))
+    assert np.ptp(pos[:, 0]) >= 10 * radius  # and are not drawn as one blob
+    return shown
+
+
+def _link_counts(params, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per undirected link (edge order), at each step: the cumulative drops over both directions
+    and the share delivered so far, from the θ draws."""
+    theta = link_deliveries(params, steps, seed)
+    n_edges = len(params.edges)
+    delivered = np.cumsum(theta[:, :n_edges] * 1 + theta[:, n_edges:], axis=0)
+    sent = 2 * np.arange(1, steps + 1)[:, None]
+    return sent - delivered, delivered / sent
 
 
 def _check_recording(rrd: Path, out: Path, steps: int, n_agents: int = 4) -> None:
@@ -58,6 +133,10 @@ def _check_recording(rrd: Path, out: Path, steps: int, n_agents: int = 4) -> Non
     np.testing.assert_allclose(
         series["/tracking/lemma4"][1], _paper_lemma4_error(10), atol=1e-12, rtol=0
     )
+    shown = _check_views(rrd, steps)
+    assert sorted(shown["delivery rate per link"]) == [
+        f"/network/delivery/{i}-{i + 1}" for i in range(3)
+    ]
 
 
 def test_simulate_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None:
@@ -76,6 +155,15 @@ def test_simulate_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None
     )
     assert res.returncode == 0, res.stderr
     _check_recording(rrd, out, 150)
+    # the links' series are those of the θ draws of trial 0: every drop injected, none lost
+    drops, share = _link_counts(config.resolve(config.load(None, [])), 150, seed=0)
+    series = read_scalars(rrd)
+    for e, (i, j) in enumerate(((0, 1), (1, 2), (2, 3))):
+        steps, rate = series[f"/network/delivery/{i}-{j}"]
+        np.testing.assert_array_equal(steps, np.arange(150))
+        np.testing.assert_allclose(rate, share[:, e], atol=1e-12, rtol=0)
+        np.testing.assert_array_equal(series[f"/network/drops/{i}-{j}/injected"][1], drops[:, e])
+        np.testing.assert_array_equal(series[f"/network/drops/{i}-{j}/lost"][1], 0)
 
 
 def test_run_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None:
@@ -88,12 +176,20 @@ def test_run_saves_a_recording_equal_to_the_results(tmp_path: Path) -> None:
 
     per_link = json.loads((out / "summary.json").read_text())["network"]["per_link"]
     assert len(per_link) == 6  # 3 links, both directions
+    # the shim's drops are the simulator's θ draws (link_deliveries, which simulate shows)
+    params = config.resolve(config.load(None, []))
+    theta = link_deliveries(params, 200, seed=0)
+    column = {(i, j): e for e, (i, j) in enumerate(params.edges.tolist())}
+    column.update({(j, i): 3 + e for (i, j), e in list(column.items())})
     for link in per_link:
         assert link["delivered"] + link["injected_drops"] == 200 and link["lost"] == 0
+        delivered = theta[:, column[(link["receiver"], link["sender"])]].sum()
+        assert link["delivered"] == delivered
+    _, share = _link_counts(params, 200, seed=0)
     series = read_scalars(rrd)
-    for i, j in ((0, 1), (1, 2), (2, 3)):
-        steps, rate = series[f"/network/links/{i}-{j}/delivery_rate"]
-        assert steps[-1] == 199 and 0.3 < rate[-1] < 0.7  # p = 0.5
+    for e, (i, j) in enumerate(((0, 1), (1, 2), (2, 3))):
+        steps, rate = series[f"/network/delivery/{i}-{j}"]
+        assert steps[-1] == 199 and rate[-1] == pytest.approx(share[-1, e], abs=1e-12)
 
 
 @pytest.mark.parametrize("text", ["save out.txt", "connect", "spawn now", "loud"])

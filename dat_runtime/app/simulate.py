@@ -11,9 +11,10 @@ from dat_runtime import config, results
 from dat_runtime.app.report import Report, Summary, default_out
 from dat_runtime.core import theory
 from dat_runtime.core.params import Mode, Params
+from dat_runtime.dashboard.aggregate import layout
 from dat_runtime.dashboard.sink import RerunSink, Target, parse_target
 from dat_runtime.runtime.signals import Stopped, on_signals
-from dat_runtime.sim import SimResult
+from dat_runtime.sim import SimResult, link_deliveries
 from dat_runtime.sim import simulate as run_simulator
 
 __all__ = ["simulate"]
@@ -73,7 +74,7 @@ def simulate(
     summary = Summary(params, final, mode.value, trials, steps, elapsed, out)
     report.summary(summary)
     if target.kind != "off":
-        _show(res, params, summary, th, target, report)
+        _show(res, params, summary, th, target, report, cfg)
     return summary
 
 
@@ -84,10 +85,19 @@ def _show(
     th: theory.Theory,
     target: Target,
     report: Report,
+    cfg: config.Config,
 ) -> None:
-    """Trial 0 to the dashboard; a served viewer runs until Ctrl-C or SIGTERM, then stops."""
+    """Trial 0 to the dashboard, its links' θ draws too; a served viewer runs until Ctrl-C or
+    SIGTERM, then stops."""
     on_signals()  # SIGTERM too must stop a served viewer
-    sink = RerunSink(params, th.ratio**params.stages, summary.final.lemma4_error, target)
+    sink = RerunSink(
+        params,
+        th.ratio**params.stages,
+        summary.final.lemma4_error,
+        target,
+        dashboard=cfg.dashboard,
+        positions=layout(cfg.graph, params),
+    )
     try:
         if sink.url:
             report.status(f"rerun: open {sink.url}")
@@ -98,6 +108,7 @@ def _show(
             res.r_hat[:, 0],
             None if res.stages is None else res.stages[:, 0],
         )
+        sink.log_theta(link_deliveries(params, summary.steps, cfg.run.seed, trial=0))
         sink.close()
         if target.kind == "serve":
             report.status(f"rerun: serving {sink.url} — Ctrl-C to stop")

@@ -23,6 +23,7 @@ __all__ = [
     "expected_laplacian",
     "expected_laplacian_dense",
     "geometric",
+    "geometric_points",
     "grid",
     "is_connected",
     "normalise_edges",
@@ -82,6 +83,12 @@ def erdos_renyi(n: int, prob: float, seed: int) -> Edges:
     return normalise_edges(np.stack([i[keep], j[keep]], axis=1), n)
 
 
+def geometric_points(n: int, seed: int) -> NDArray[np.float64]:
+    """The (n, 2) points of :func:`geometric`'s agents, agent i at row i."""
+    pts = np.random.default_rng(seed).random((n, 2))
+    return pts[np.argsort(pts[:, 0], kind="stable")]
+
+
 def geometric(n: int, radius: float, seed: int) -> Edges:
     """Random geometric graph: n points uniform in the unit square, linked within ``radius``.
 
@@ -89,8 +96,7 @@ def geometric(n: int, radius: float, seed: int) -> Edges:
     """
     from scipy.spatial import cKDTree
 
-    pts = np.random.default_rng(seed).random((n, 2))
-    pts = pts[np.argsort(pts[:, 0], kind="stable")]
+    pts = geometric_points(n, seed)
     pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")
     return normalise_edges(pairs, n)
 

@@ -8,7 +8,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dat_runtime.config import Config
 from dat_runtime.core import theory
+from dat_runtime.dashboard import aggregate
 from dat_runtime.dashboard.sink import RerunSink, Target
 
 if TYPE_CHECKING:
@@ -18,10 +20,12 @@ __all__ = ["MonitorFeed"]
 
 
 class MonitorFeed:
-    """Streams a monitor's completed steps to a Rerun sink opened on ``target`` at :meth:`start`."""
+    """Streams a monitor's completed steps to a Rerun sink opened on ``target`` at :meth:`start`;
+    ``cfg`` (the run's config) gives the dashboard's settings and the graph's layout."""
 
-    def __init__(self, target: Target) -> None:
+    def __init__(self, target: Target, cfg: Config | None = None) -> None:
         self._target = target
+        self._cfg = cfg
         self.sink: RerunSink | None = None
         self._done = 0
 
@@ -36,6 +40,8 @@ class MonitorFeed:
             lemma4_error,
             self._target,
             stage_every=max(1, asm.steps // 100),  # ~100 tensors a run: the live view needs no more
+            dashboard=None if self._cfg is None else self._cfg.dashboard,
+            positions=aggregate.layout(None if self._cfg is None else self._cfg.graph, params),
         )
         if self.sink.url:
             sys.stderr.write(f"rerun: open {self.sink.url}\n")
