@@ -303,3 +303,154 @@ def test_plot_writes_the_paper_figures(tmp_path: Path, monkeypatch: pytest.Monke
     np.testing.assert_allclose(lemma4, _paper_lemma4_error(10), atol=1e-12, rtol=0)
     res = cli("plot", str(tmp_path / "nothing"), "--out", str(figs))
     assert res.returncode == 2 and "not a results directory" in res.stderr
+
+
+def _percentile(v: np.ndarray, q: float) -> float:
+    """The q-th percentile of v by linear interpolation between the order statistics (numpy's
+    default), written out."""
+    s = np.sort(v)
+    pos = q / 100 * (len(s) - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, len(s) - 1)
+    return float(s[lo] + (pos - lo) * (s[hi] - s[lo]))
+
+
+def _bands(values: np.ndarray) -> np.ndarray:
+    """(K, N) -> (K, 5): min, p5, p50, p95, max of each row."""
+    return np.array([[_percentile(row, q) for q in (0, 5, 50, 95, 100)] for row in values])
+
+
+def _worst_named(rows: list) -> list[list[int]]:
+    """The agent ids a worst-agents text line names, in order."""
+    return [[int(i) for i in re.findall(r"agent (\d+) \(", row[0])] for row in rows]
+
+
+def _check_aggregates(
+    rrd: Path, out: Path, steps: int, n_agents: int, worst: int, blocks: list[range]
+) -> None:
+    """The aggregate recording against the trace: the bands, the worst agents by name and their
+    errors, the heat map's block means."""
+    t = trace(out, trial=0)
+    x, r, r_hat = (t[c].reshape(steps, n_agents) for c in ("x", "r", "r_hat"))
+    err = x - r.mean(axis=1, keepdims=True)
+    series = read_scalars(rrd)
+    for entity, v in (
+        ("/error/bands", err),
+        ("/agents/x", x),
+        ("/agents/r", r),
+        ("/agents/r_hat", r_hat),
+    ):
+        at, got = series[entity]
+        np.testing.assert_allclose(got, _bands(v[at]), atol=1e-9, rtol=0, err_msg=entity)
+    comps = read_components(rrd)
+    at, rows = comps["/error/worst_agents"]["TextLog:text"]
+    np.testing.assert_array_equal(at, np.arange(steps))
+    named = _worst_named(rows)
+    for m in range(steps):  # largest |error| first, the lower id first among equals
+        expect = sorted(range(n_agents), key=lambda i: (-abs(err[m, i]), i))[:worst]
+        assert named[m] == expect, m
+    np.testing.assert_allclose(
+        series["/error/worst"][1], np.take_along_axis(err, np.array(named), 1), atol=1e-12
+    )
+    stages = np.stack([t[f"x_{p}"].reshape(steps, n_agents) for p in range(1, 11)], axis=-1)
+    at, tensors = comps["/stages"]["Tensor:data"]
+    assert len(at) > 0
+    for m, (tensor,) in zip(at, tensors, strict=True):
+        got = np.array(tensor["buffer"]).reshape(tensor["shape"])
+        expect = np.array([[stages[m, list(b), p].mean() for b in blocks] for p in range(10)])
+        np.testing.assert_allclose(got, expect, atol=1e-12, rtol=0)
+
+
+AGGREGATE_ENTITIES = {
+    "/tracking/error_norm",
+    "/tracking/delta",
+    "/tracking/lemma4",
+    "/error/bands",
+    "/error/worst",
+    "/error/worst_agents",
+    "/agents/r",
+    "/agents/r_hat",
+    "/agents/x",
+    "/stages",
+    "/network/graph",
+    "/network/graph/links",
+    "/network/delivery",
+    "/network/drops/injected",
+    "/network/drops/lost",
+}
+
+
+def test_a_1000_agent_recording_holds_aggregates_equal_to_the_trace(tmp_path: Path) -> None:
+    """N = 1,000 on a geometric graph: a fixed set of entities (per agent there would be 4 N +
+    3 |E| of them), each aggregate equal to its computation from the trace and the θ draws."""
+    rrd, out, steps = tmp_path / "g.rrd", tmp_path / "g", 60
+    sets = ["graph.agents=1000", "graph.radius=0.07"]
+    res = cli(
+        "simulate",
+        str(Path(__file__).resolve().parents[1] / "configs" / "geometric_10k.toml"),
+        *[a for s in sets for a in ("--set", s)],
+        "--trials",
+        "1",
+        "--steps",
+        str(steps),
+        "--all-stages",
+        "--out",
+        str(out),
+        "--rerun",
+        f"save {rrd}",
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    comps = read_components(rrd)
+    assert set(comps) - {"/__properties"} == AGGREGATE_ENTITIES
+    _check_aggregates(rrd, out, steps, 1000, 5, [range(10 * b, 10 * b + 10) for b in range(100)])
+    params = config.resolve(
+        config.load(Path(__file__).resolve().parents[1] / "configs" / "geometric_10k.toml", sets)
+    )
+    drops, share = _link_counts(params, steps, seed=0)
+    series = read_scalars(rrd)
+    np.testing.assert_allclose(series["/network/delivery"][1], _bands(share), atol=1e-12)
+    np.testing.assert_allclose(series["/network/drops/injected"][1], _bands(drops), atol=1e-9)
+    np.testing.assert_array_equal(series["/network/drops/lost"][1], 0)
+    shown = _check_views(rrd, steps)
+    assert shown["the worst agents"] == ["/error/worst_agents"]
+    nodes = comps["/network/graph"]["GraphNodes:node_ids"][1][0]
+    assert nodes == [str(i) for i in range(1000)]
+
+
+def test_the_monitor_logs_aggregates_past_the_configured_threshold(tmp_path: Path) -> None:
+    """``dashboard.aggregate_above`` below N: a run's monitor logs the aggregates, here of the
+    paper example's 4 agents with 3 heat map columns (blocks {0, 1}, {2}, {3})."""
+    rrd, out, steps = tmp_path / "run.rrd", tmp_path / "run", 200
+    res = cli(
+        "run",
+        "--steps",
+        str(steps),
+        "--all-stages",
+        "--set",
+        "dashboard.aggregate_above=3",
+        "--set",
+        "dashboard.worst=2",
+        "--set",
+        "dashboard.heat_columns=3",
+        "--out",
+        str(out),
+        "--rerun",
+        f"save {rrd}",
+    )
+    assert res.returncode == 0, res.stderr
+    assert set(read_components(rrd)) - {"/__properties"} == AGGREGATE_ENTITIES
+    _check_aggregates(rrd, out, steps, 4, 2, [range(0, 2), range(2, 3), range(3, 4)])
+    _check_views(rrd, steps)
+    # the monitor's per-link figures at the end: delivered over both directions / 2 T
+    import json
+
+    per_link = json.loads((out / "summary.json").read_text())["network"]["per_link"]
+    got = {(d["receiver"], d["sender"]): d for d in per_link}
+    share = [
+        (got[(i, j)]["delivered"] + got[(j, i)]["delivered"]) / (2 * steps)
+        for i, j in ((0, 1), (1, 2), (2, 3))
+    ]
+    at, rate = read_scalars(rrd)["/network/delivery"]
+    assert at[-1] == steps - 1
+    np.testing.assert_allclose(rate[-1], _bands(np.array([share]))[0], atol=1e-12)
