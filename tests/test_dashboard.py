@@ -82,7 +82,10 @@ def _check_views(rrd: Path, steps: int) -> dict[str, list[str]]:
                 # to the last step (a tensor: the monitor logs one every steps // 100)
                 assert at is not None and at.max() >= steps - max(1, steps // 100), (v["name"], p)
             if v["class"] == "TimeSeries":
-                assert len(at) >= 2 and np.isfinite(np.array(rows, dtype=float)).all(), p
+                # a series of every step, or (the links, whose counters the monitor has only as
+                # totals) one point per monitor update at least
+                assert len(at) >= (1 if p.startswith("/network/") else 2), p
+                assert np.isfinite(np.array(rows, dtype=float)).all(), p
         shown[v["name"]] = ents
     (graph,) = [v for v in views if v["class"] == "Graph"]
     (entity,) = shown[graph["name"]]
@@ -95,8 +98,11 @@ def _check_views(rrd: Path, steps: int) -> dict[str, list[str]]:
         assert lo <= pos[:, axis].min() and pos[:, axis].max() <= hi
     lo, hi = bounds["x_range"]
     assert np.ptp(pos[:, 0]) >= 0.8 * (hi - lo)  # the nodes fill the view across
+    # and are not drawn as one blob: most nodes are further from their nearest one than a node
+    # is wide
     radius = float(np.max(comps[entity]["GraphNodes:radii"][1][0]))
-    assert np.ptp(pos[:, 0]) >= 10 * radius  # and are not drawn as one blob
+    gaps = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1) + np.diag(np.full(len(pos), np.inf))
+    assert np.median(gaps.min(axis=1)) >= 2 * radius
     return shown
 
 
@@ -350,7 +356,7 @@ def _check_aggregates(
         expect = sorted(range(n_agents), key=lambda i: (-abs(err[m, i]), i))[:worst]
         assert named[m] == expect, m
     np.testing.assert_allclose(
-        series["/error/worst"][1], np.take_along_axis(err, np.array(named), 1), atol=1e-12
+        series["/error/worst"][1], np.abs(np.take_along_axis(err, np.array(named), 1)), atol=1e-12
     )
     stages = np.stack([t[f"x_{p}"].reshape(steps, n_agents) for p in range(1, 11)], axis=-1)
     at, tensors = comps["/stages"]["Tensor:data"]

@@ -23,8 +23,9 @@ __all__ = ["BANDS", "bands", "worst", "block_bounds", "heat_blocks", "layout", "
 BANDS = ("min", "p5", "p50", "p95", "max")
 _PERCENTILES = (0.0, 5.0, 50.0, 95.0, 100.0)
 
-LAYOUT_SPAN = 1000.0
-"""The width of the graph's layout in the graph view's units (its height is at most this)."""
+LAYOUT_SPAN = 250.0
+"""The width of the graph's layout in the graph view's units (its height is at most this): about
+the panel's width in pixels, so that the labels, whose size is in these units, read."""
 
 
 def bands(values: NDArray[np.float64]) -> NDArray[np.float64]:

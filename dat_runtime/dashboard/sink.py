@@ -21,7 +21,7 @@ with one series per band (min, p5, p50, p95, max over the agents or links at eac
 :mod:`dat_runtime.dashboard.aggregate`)::
 
     error/bands             of x_i^n(k) − r̄(k)
-    error/worst             the errors of the ``dashboard.worst`` agents of largest |error|
+    error/worst             the |error| of the ``dashboard.worst`` agents of largest |error|
     error/worst_agents      those agents by name, a line of text per step
     agents/r, r_hat, x      of r_i(k), r̂_i(k), x_i^n(k)
     stages                  n × B, B = ``dashboard.heat_columns`` blocks of consecutive agents,
@@ -355,7 +355,7 @@ class RerunSink:
         self.rec.log(
             "error/worst",
             rr.SeriesLines(
-                names=[f"worst {r + 1}" for r in range(k)],
+                names=[f"|error| worst {r + 1}" for r in range(k)],
                 colors=agent_colors(k).tolist(),
                 widths=[1.0] * k,
             ),
@@ -383,11 +383,12 @@ class RerunSink:
 
     def _blueprint(self, rrb: Any) -> Any:
         """The layout of :attr:`views`: the two figures of the paper on top; below, the per agent
-        series, the heat map, the graph above its text logs, the two link plots."""
+        series, the heat map (above the worst agents), the graph (above the link delivery), the
+        two link plots."""
 
         def make(v: View) -> Any:
-            if v.kind == "tensor":
-                return rrb.TensorView(origin=v.origin, name=v.name)
+            if v.kind == "tensor":  # stretched over the panel: n × N is wider than tall
+                return rrb.TensorView(origin=v.origin, name=v.name, view_fit="Fill")
             if v.kind == "text":
                 return rrb.TextLogView(origin=v.origin, name=v.name)
             if v.kind == "graph":
@@ -416,13 +417,17 @@ class RerunSink:
             ]
 
         tracking, error, agents = (make(v) for v in self.views[:3])
+        (tensor,) = of("tensor")
+        (graph,) = of("graph")
+        texts = {v.origin: make(v) for v in self.views if v.kind == "text"}
+        link_text = texts.pop("/network/graph/links")
         return rrb.Blueprint(
             rrb.Vertical(
                 rrb.Horizontal(tracking, error),
                 rrb.Horizontal(
                     agents,
-                    *of("tensor"),
-                    rrb.Vertical(*of("graph"), *of("text")),
+                    rrb.Vertical(tensor, *texts.values(), row_shares=[2] + [1] * len(texts)),
+                    rrb.Vertical(graph, link_text, row_shares=[3, 1]),
                     rrb.Vertical(*of("series", "/network")),
                 ),
             ),
@@ -568,7 +573,7 @@ class RerunSink:
             self._col(path, steps, aggregate.bands(v))
         ids = aggregate.worst(err, self.dashboard.worst)
         top = np.take_along_axis(err, ids, axis=1)
-        self._col("error/worst", steps, top)
+        self._col("error/worst", steps, np.abs(top))
         text = [
             f"worst {len(row)} at step {m}: "
             + ", ".join(f"agent {i} ({e:+.3g})" for i, e in zip(row, vals, strict=True))
@@ -649,7 +654,7 @@ class RerunSink:
 
     def _log_graph(self) -> None:
         """The graph (static: it does not change during a run), each node where
-        :attr:`positions` puts it, about a third of the typical spacing across."""
+        :attr:`positions` puts it, a third of the typical spacing across."""
         rr = self._rr
         n = self.params.n_agents
         nodes = [str(i) for i in range(n)]
