@@ -400,8 +400,11 @@ def test_two_sites_joined_by_the_router(
     p.engine.podman("run", "-d", "--rm", "--name", listener, "--network", site_b, *python,
                     "-m", "http.server", "8000")  # fmt: skip
     try:
-        nets = json.loads(p.engine.podman("inspect", "--format",
-                                          "{{json .NetworkSettings.Networks}}", listener).stdout)
+        nets = json.loads(
+            p.engine.podman(
+                "inspect", "--format", "{{json .NetworkSettings.Networks}}", listener
+            ).stdout
+        )
         ip_b = nets[site_b]["IPAddress"]
 
         def probe(site: str) -> str:
