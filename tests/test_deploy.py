@@ -1,6 +1,6 @@
 """The deployment files, checked by their own tools: hadolint on the Dockerfile, Compose's
 ``config`` on deploy/compose.yaml (the compose-go binary, as ``docker compose config`` runs it) and
-kubernetes-validate on deploy/k8s/.  Each tool comes from a PyPI package of the ``deploy`` extra
+kubernetes-validate on deploy/k8s/.  Each tool comes from a Python package of the ``deploy`` extra
 (``pip install -e '.[deploy]'``; .ci/run installs it).  Each check is also shown a broken file,
 so a tool that accepts anything would fail the test.  A missing tool skips, saying which; under
 CI (``CI`` set) it fails instead."""
