@@ -12,6 +12,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -217,7 +218,9 @@ def _step_of(line: str) -> int:
 def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, realtime: bool = False):
     """A Python router, the monitor and the paper example's 4 agents in client mode on loopback;
     the router is SIGKILLed once the monitor's progress shows step ``outage_at``, and started again
-    on the same port.  Returns (summary, trace x, agents' RESULT reports, router restart time)."""
+    on the same port.  Returns (summary, trace x, agents' RESULT reports, router outage), the
+    outage as (seconds from the SIGKILL until the new router's port accepts TCP connections,
+    seconds until it has said READY)."""
     (port,) = free_tcp_ports(1)
     ep = loopback(port)
     common = ["--zenoh-mode", "client", "--connect", ep, "--set", f"runtime.run='{name}'"]
@@ -261,8 +264,9 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, real
         t_down = time.monotonic()
         router = start("router", "--listen", ep, "--announce")
         procs.append(router)
+        listening_s = _until_listening(port, t_down)
         assert router.stdout.readline().strip() == "READY"
-        restart_s = time.monotonic() - t_down
+        restart_s = (listening_s, time.monotonic() - t_down)
         reports = []
         for a in agents:
             stdout, stderr = a.communicate(timeout=300)
@@ -276,6 +280,20 @@ def _router_run(tmp_path: Path, name: str, sets: list[str], outage_at: int, real
     return summary, x, reports, restart_s
 
 
+def _until_listening(port: int, since: float, timeout: float = 60.0) -> float:
+    """Seconds from ``since`` until a TCP connection to the loopback ``port`` is accepted (polled
+    every 5 ms: the clients cannot have reconnected earlier)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+            return time.monotonic() - since
+        except OSError:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"nothing listens on port {port} after {timeout} s") from None
+            time.sleep(0.005)
+
+
 def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     """Every agent reaches the others through one router; it is killed and restarted mid-run.
     The agents, cut off, hold; the clients reconnect; the run resumes where it stopped, the
@@ -286,7 +304,7 @@ def test_router_restart_lockstep_run_resumes(tmp_path: Path) -> None:
     summary, x, reports, restart_s = _router_run(
         tmp_path, "rrlock", ["run.steps=3000", "run.seed=4"], 300
     )
-    print("router down", round(restart_s, 2), "s; agents", reports)
+    print("router down", round(restart_s[0], 2), "s; agents", reports)
     assert summary["steps_recorded"] == steps
     for rep in reports:
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
@@ -303,16 +321,16 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
     the outage are lost, counted, and the exchange resumes after the clients reconnect.
 
     How many: a link j → i carries nothing from the router's SIGKILL until both clients are
-    connected to the new router again.  The router accepts again at most ``restart_s`` after the
-    kill (measured: to its READY line); a client retries its router with a back-off of at most
-    ``retry_period_ms``'s maximum (make_config: 1 s), so it is connected again within that long
-    after the router accepts.  Every step whose exchange falls in that outage is lost: per link,
-    lost is at least restart_s / period, and at most (restart_s + the longest retry period) /
-    period, give or take the steps in flight at either end (3), once the messages that did come
-    but after their step's deadline (``late``, a loaded machine's, not the outage's) are taken
-    off."""
+    connected to the new router again.  That is no sooner than the new router's port accepts TCP
+    connections (``listening_s`` after the kill, measured by connecting to it), and no later than
+    the longest back-off a client retries its router with (``retry_period_ms``'s maximum,
+    make_config: 1 s) after the router is up (``ready_s``: its READY line read).  Every step
+    whose exchange falls in that outage is lost: per link, lost is at least listening_s /
+    period, and at most (ready_s + the longest retry period) / period, give or take the steps in
+    flight at either end (3), once the messages that did come but after their step's deadline
+    (``late``, a loaded machine's, not the outage's) are taken off."""
     period_ms, steps = 20, 1000
-    summary, x, reports, restart_s = _router_run(
+    summary, x, reports, (listening_s, ready_s) = _router_run(
         tmp_path,
         "rrreal",
         [f"run.steps={steps}", "runtime.clock='realtime'", f"runtime.period_ms={period_ms}"],
@@ -321,9 +339,13 @@ def test_router_restart_realtime_run_counts_the_outage_as_lost(tmp_path: Path) -
     )
     retry_max_s = inspect.signature(make_config).parameters["retry_period_ms"].default[1] / 1000
     period = period_ms / 1000
-    low = math.floor(restart_s / period) - 3
-    high = math.ceil((restart_s + retry_max_s) / period) + 3
-    print(f"router down {restart_s:.2f} s: each link must lose {low}..{high}; agents", reports)
+    low = math.floor(listening_s / period) - 3
+    high = math.ceil((ready_s + retry_max_s) / period) + 3
+    print(
+        f"router listening after {listening_s:.2f} s, ready after {ready_s:.2f} s: each link must "
+        f"lose {low}..{high}; agents",
+        reports,
+    )
     assert summary["steps_recorded"] == steps
     for rep in reports:
         assert rep["steps"] == steps and rep["gone"] >= 1 and rep["back"] >= 1, rep
