@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dat_runtime import config, results
+from dat_runtime import config
 from dat_runtime.app.report import Report, Summary, default_out, read_summary
 from dat_runtime.core.params import Params
 from dat_runtime.dashboard.sink import parse_target
-from dat_runtime.runtime.fault_plan import check_plan
-from dat_runtime.runtime.launcher import MONITOR_RESTARTS, check_policy, launch
+from dat_runtime.runtime.launcher import launch
 from dat_runtime.runtime.signals import on_signals
 from dat_runtime.transport.zenoh_transport import make_config
 
@@ -38,24 +37,15 @@ def run(
     it started has been shut down.
     """
     on_signals()
-    # a bad --rerun, --restart, --connect or fault plan is refused before anything starts
+    # a bad --rerun or --connect is refused before anything starts; a bad --restart, fault
+    # plan or --out by launch, before it starts anything
     parse_target(rerun)
-    check_policy(restart, max_restarts)
-    check_plan(
-        cfg,
-        restart=restart,
-        max_restarts=max_restarts,
-        monitor_restarts=MONITOR_RESTARTS,
-        router=router,
-        security=security_dir is not None,
-    )
     make_config(connect=connect or ())
-    out = out or default_out("run")
-    results.prepare_dir(out, overwrite)
     res = launch(
         cfg,
         params,
-        out,
+        out or default_out("run"),
+        overwrite=overwrite,
         all_stages=all_stages,
         connect=connect,
         rerun=rerun,
@@ -65,7 +55,7 @@ def run(
         router=router,
     )
     summary = read_summary(
-        out,
+        res.out,
         params,
         mode=f"run ({cfg.runtime.clock})",
         steps=cfg.run.steps,

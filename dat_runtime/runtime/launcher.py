@@ -61,6 +61,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dat_runtime import config as cfg_mod
+from dat_runtime import results
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError, TransportError
 from dat_runtime.runtime import protocol
@@ -166,6 +167,7 @@ def launch(
     params: Params,
     out: Path,
     *,
+    overwrite: bool = False,
     all_stages: bool = False,
     connect: list[str] | None = None,
     rerun: str = "off",
@@ -185,6 +187,10 @@ def launch(
     ``restart``, ``max_restarts``: the supervision policy (module docstring).
     ``router``: start a router too and make every process its client (no direct links), which
     a fault plan may restart.  ``cfg.faults``: the fault plan carried out (docs/faults.md).
+    ``overwrite``: ``out`` may hold an earlier run's results.
+
+    A policy, fault plan or ``out`` it cannot use is refused (:class:`ConfigError`) before it
+    starts anything or writes into ``out``.
 
     Raises :class:`Stopped` on SIGTERM, SIGINT or SIGHUP, once every child is stopped.
     """
@@ -194,6 +200,7 @@ def launch(
             params,
             out,
             check,
+            overwrite=overwrite,
             all_stages=all_stages,
             connect=connect,
             rerun=rerun,
@@ -212,6 +219,7 @@ def _launch(
     out: Path,
     check: Callable[[], None],
     *,
+    overwrite: bool,
     all_stages: bool,
     connect: list[str] | None,
     rerun: str,
@@ -238,7 +246,7 @@ def _launch(
     if cfg.runtime.journal_dir is None:  # each agent's journal goes with the results
         runtime = cfg.runtime.model_copy(update={"journal_dir": str(out.resolve())})
         cfg = cfg.model_copy(update={"runtime": runtime})
-    out.mkdir(parents=True, exist_ok=True)
+    results.prepare_dir(out, overwrite)
     run_cfg = out / "config.json"
     run_cfg.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
     n_agents = params.n_agents
