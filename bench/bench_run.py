@@ -140,7 +140,7 @@ def main() -> None:
 
 def journal_write_us(stages: int, degree: int = 2, steps: int = 20_000) -> float:
     """CPU µs (this thread) of one step's journal record as an agent writes it: the counters
-    snapshot, the one-step payload (Recorder.pack_last), its encoding and the framed write(2)."""
+    snapshot, the one-step payload filled in place (Recorder.last_into) and the framed write(2)."""
     import time
 
     from dat_runtime.runtime.agent_journal import AgentJournal
@@ -156,12 +156,14 @@ def journal_write_us(stages: int, degree: int = 2, steps: int = 20_000) -> float
             Path(tmp), run="bench", agent=0, steps=steps, seed=0, stages=stages, rejoin=False
         )
         journal.begin(0)
+        record = journal.writer(stages + 2 + 5 + 3 * degree)
         spent = 0.0
         for m in range(steps):
             batch.add(x, 1.0, 1.0)
             t0 = time.thread_time()
             c = {j: v.copy() for j, v in counters.items()}  # what transport.counters() returns
-            journal.step(m, batch.pack_last(c, [m] * degree, order))
+            batch.last_into(record.values, c, [m] * degree, order)
+            record.write(m)
             spent += time.thread_time() - t0
         journal.close()
     return 1e6 * spent / steps

@@ -261,7 +261,7 @@ def inprocess_run(
                     SimulatedSensor(params, i, seed),
                     steps,
                     telemetry_every=telemetry_every,
-                    journal=None if journal is None else journal.step,
+                    journal=journal,
                 )
             except BaseException as err:  # surfaced below
                 errors.append(err)

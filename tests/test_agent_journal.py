@@ -56,6 +56,34 @@ def test_a_restarted_process_finds_its_predecessors_steps(tmp_path: Path) -> Non
         assert j.segments == []
 
 
+def test_a_step_writer_appends_what_step_appends(tmp_path: Path) -> None:
+    """The record a writer fills in place is byte for byte the one :meth:`AgentJournal.step`
+    encodes afresh, at every step (its header's step and its CRC follow each rewrite)."""
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(6, 3 + 2 + 5 + 3 * 2))
+    values[:, 5:] = rng.integers(0, 1000, size=(6, 11))
+    for k, writer in enumerate((False, True)):
+        with AgentJournal(
+            tmp_path / str(k), run="dat", agent=2, steps=100, seed=1, stages=3, rejoin=False
+        ) as j:
+            j.begin(0)
+            record = j.writer(values.shape[1])
+            for m, v in zip((0, 1, 2, 7, 2**40, 99), values, strict=True):
+                if writer:
+                    record.values[:] = v
+                    record.write(m)
+                else:
+                    j.step(m, v)
+    a, b = (agent_path(tmp_path / str(k), 2).read_bytes() for k in range(2))
+    assert a == b
+    assert len(read(agent_path(tmp_path / "1", 2), agent_digest("dat", 2, 100, 1, 3))) == 7
+
+
+def test_counters_copy_every_field() -> None:
+    c = LinkCounters(*range(1, 9))
+    assert c.copy() == c and c.copy() is not c
+
+
 def test_the_journal_holds_every_step_as_the_batches_carry_it(tmp_path: Path) -> None:
     """Every agent of a lockstep run with drops journals each step it completes; handed over as
     batches, the journal alone gives the monitor the same trace and the same counters as the

@@ -22,14 +22,11 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
-
-import numpy as np
-from numpy.typing import NDArray
 
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.runtime import telemetry
+from dat_runtime.runtime.agent_journal import AgentJournal
 from dat_runtime.runtime.clock import Clock
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat
 from dat_runtime.runtime.sensor import ExternalSensor, SimulatedSensor
@@ -61,7 +58,7 @@ def run_agent(
     telemetry_every: int = 1,
     heartbeat: Heartbeat | NullHeartbeat = NO_HEARTBEAT,
     start: int = 0,
-    journal: Callable[[int, NDArray[np.float64]], None] | None = None,
+    journal: AgentJournal | None = None,
 ) -> AgentResult:
     """Run steps ``start`` … ``steps − 1`` (or until ``stop`` is set); returns what was done.
 
@@ -69,10 +66,10 @@ def run_agent(
     second).
 
     Telemetry goes out in batches of ``telemetry_every`` steps; what is buffered is sent when the
-    loop ends for any reason, so the monitor gets every step that was done.  ``journal``: called
-    with each step m and its one-step telemetry values (its record, the counters up to m) once
-    its decision is made, before the next prediction goes out, so a step done is on disk even
-    if the process is then killed (:mod:`.agent_journal`).  ``start > 0``: a restarted agent
+    loop ends for any reason, so the monitor gets every step that was done.  ``journal``: each
+    step m is appended to it as a one-step telemetry payload (its record, the counters up to m)
+    once its decision is made, before the next prediction goes out, so a step done is on disk
+    even if the process is then killed (:mod:`.agent_journal`).  ``start > 0``: a restarted agent
     rejoining the run with a fresh ``core`` (``sensor`` already at ``start``).
     """
     done = start
@@ -90,10 +87,15 @@ def run_agent(
         transport.publish_telemetry(batch.first, batch.pack(total(c), links))
 
     order = transport.neighbours
+    if journal is not None:  # one record, filled in place at every step
+        size = telemetry.record_size(len(core.x)) + len(telemetry.COUNTERS)
+        record = journal.writer(size + len(telemetry.LINK_COUNTERS) * len(order))
+        last_into, values, write = batch.last_into, record.values, record.write
 
     def note(m: int, got: Inbox) -> None:  # step m's journal record: the inbox is not counted yet
         used = [delivered[j] + (got.get(j) is not None) for j in order]
-        journal(m, batch.pack_last(transport.counters(), used, order))
+        last_into(values, transport.counters(), used, order)
+        write(m)
 
     def count(inbox: Inbox) -> None:
         for j, x_j in inbox.items():

@@ -29,12 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dat_runtime.runtime import telemetry
-from dat_runtime.runtime.journal_file import START, Journal, Record
+from dat_runtime.runtime.journal_file import START, Frame, Journal, Record
 from dat_runtime.transport import codec
 
 __all__ = [
     "AgentJournal",
     "Segment",
+    "StepWriter",
     "agent_digest",
     "agent_path",
     "hand_over_batches",
@@ -42,6 +43,7 @@ __all__ = [
 ]
 
 _STEP = struct.Struct("<Q")
+_STEP_AT = 24  # where a payload's header holds its step (docs/wire-format.md)
 
 
 def agent_path(directory: Path, agent: int) -> Path:
@@ -78,7 +80,7 @@ def read_segments(records: Iterator[Record], agent: int) -> list[Segment]:
         if rec.agent == START and len(rec.payload) == _STEP.size:
             segments.append(Segment(_STEP.unpack(rec.payload)[0]))
         elif rec.agent == agent and segments and len(rec.payload) >= codec.HEADER_SIZE:
-            step = int.from_bytes(rec.payload[24:32], "little")
+            step = int.from_bytes(rec.payload[_STEP_AT : _STEP_AT + _STEP.size], "little")
             values = np.frombuffer(rec.payload, dtype="<f8", offset=codec.HEADER_SIZE)
             segments[-1].steps[step] = values
     return segments
@@ -169,6 +171,12 @@ class AgentJournal:
         payload = codec.encode(codec.Kind.TELEMETRY, self._run_id, self._agent, m, self._n, values)
         self._journal.append_one(self._agent, 0, payload)
 
+    def writer(self, count: int) -> StepWriter:
+        """A writer of this agent's steps whose one-step payloads hold ``count`` values: its
+        :attr:`~StepWriter.values` are filled in place and :meth:`~StepWriter.write` appends them
+        (what :meth:`step` does, without a new payload each step)."""
+        return StepWriter(self._journal, self._run_id, self._agent, self._n, count)
+
     def close(self) -> None:
         self._journal.close()
 
@@ -177,3 +185,22 @@ class AgentJournal:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class StepWriter:
+    """One agent's one-step telemetry payload of ``count`` values, encoded once as
+    :func:`codec.encode` does and rewritten in place at every step: fill :attr:`values`, then
+    :meth:`write` step m's record (the payload with its header's step set to m)."""
+
+    def __init__(self, journal: Journal, run_id: int, agent: int, stages: int, count: int) -> None:
+        header = codec.encode(codec.Kind.TELEMETRY, run_id, agent, 0, stages, np.zeros(count))
+        self._journal = journal
+        self._frame = Frame(agent, 0, len(header))
+        self._frame.payload[:] = header
+        self._step = self._frame.payload[_STEP_AT : _STEP_AT + _STEP.size]
+        self.values = np.frombuffer(self._frame.payload, dtype="<f8", offset=codec.HEADER_SIZE)
+
+    def write(self, m: int) -> None:
+        """Append step ``m`` with the values held now."""
+        _STEP.pack_into(self._step, 0, m)
+        self._journal.append_frame(self._frame)

@@ -187,7 +187,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             telemetry_every=rt.telemetry_every,
             start=start,
             heartbeat=hb,
-            journal=None if journal is None else journal.step,
+            journal=journal,
         )
         links = {str(j): c.as_dict() for j, c in shim.counters().items()}
         if plan.expect_monitor:

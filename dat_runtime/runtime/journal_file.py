@@ -26,7 +26,7 @@ from pathlib import Path
 
 from dat_runtime.errors import ConfigError
 
-__all__ = ["START", "Record", "Journal", "read"]
+__all__ = ["START", "Frame", "Record", "Journal", "read"]
 
 START = 0xFFFFFFFF  # agent id of a start marker
 _MAGIC = b"DATJ"
@@ -70,6 +70,24 @@ def _scan(path: Path, digest: bytes) -> tuple[list[Record], int]:
         records.append(Record(agent, flags, body[_META.size :]))
         at += _FRAME.size + len(body)
     return records, at
+
+
+class Frame:
+    """One record's bytes, made once and rewritten in place: for a writer that appends a record
+    of the same agent, flags and payload size again and again (:meth:`Journal.append_frame`).
+    ``payload`` is a writable view of the payload's bytes."""
+
+    def __init__(self, agent: int, flags: int, size: int) -> None:
+        self.buf = bytearray(_FRAME.size + _META.size + size)
+        _META.pack_into(self.buf, _FRAME.size, agent, flags)
+        self.payload = memoryview(self.buf)[_FRAME.size + _META.size :]
+        self._body = memoryview(self.buf)[_FRAME.size :]
+        self._size = size
+
+    def seal(self) -> memoryview:
+        """The record's bytes with the length and CRC of what the payload holds now."""
+        _FRAME.pack_into(self.buf, 0, self._size, zlib.crc32(self._body))
+        return memoryview(self.buf)
 
 
 class Journal:
@@ -124,6 +142,13 @@ class Journal:
         """Append one record (``append`` of one :class:`Record`, without building it)."""
         body = _META.pack(agent, flags) + payload
         buf = _FRAME.pack(len(payload), zlib.crc32(body)) + body
+        while buf:
+            buf = buf[os.write(self._fd, buf) :]
+        self._dirty = True
+
+    def append_frame(self, frame: Frame) -> None:
+        """Append ``frame`` as one record (its payload as it is now)."""
+        buf = frame.seal()
         while buf:
             buf = buf[os.write(self._fd, buf) :]
         self._dirty = True

@@ -20,7 +20,6 @@ payload whose count does not have this form.
 
 from __future__ import annotations
 
-import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -42,7 +41,6 @@ __all__ = [
 
 COUNTERS = ("received", "injected_drops", "lost", "late", "invalid")
 LINK_COUNTERS = ("delivered", "injected_drops", "lost")
-_COUNTS = operator.attrgetter(*COUNTERS)  # a link's COUNTERS, as a tuple
 
 
 def record_size(stages: int) -> int:
@@ -101,23 +99,32 @@ class Recorder:
         rows[:, -2:] = self._refs
         return np.concatenate([rows.ravel(), *_tail(counters, links)])
 
-    def pack_last(
-        self, counters: Mapping[int, LinkCounters], delivered: Sequence[int], order: Sequence[int]
-    ) -> NDArray[np.float64]:
-        """The payload of the newest record alone (a batch of one step), as :meth:`pack` gives
-        it for these counters summed over the links, then (delivered, injected_drops, lost) per
-        neighbour of ``order`` (``delivered`` in the same order).  Written out for the journal,
-        which calls it at every step."""
+    def last_into(
+        self,
+        out: NDArray[np.float64],
+        counters: Mapping[int, LinkCounters],
+        delivered: Sequence[int],
+        order: Sequence[int],
+    ) -> None:
+        """Write into ``out`` the payload of the newest record alone (a batch of one step), as
+        :meth:`pack` gives it for these counters summed over the links, then (delivered,
+        injected_drops, lost) per neighbour of ``order`` (``delivered`` in the same order).
+        Written out for the journal, which calls it at every step."""
         k = len(self._refs) - 1
         n = self._x.shape[1]
-        links = [counters[j] for j in order]
-        tail = [*self._refs[k], *map(sum, zip(*map(_COUNTS, links), strict=True))]
-        for c, used in zip(links, delivered, strict=True):
+        received = injected = lost = late = invalid = 0
+        tail = [*self._refs[k], 0, 0, 0, 0, 0]
+        for j, used in zip(order, delivered, strict=True):
+            c = counters[j]
+            received += c.received
+            injected += c.injected_drops
+            lost += c.lost
+            late += c.late
+            invalid += c.invalid
             tail += (used, c.injected_drops, c.lost)
-        out = np.empty(n + len(tail))
+        tail[2:7] = received, injected, lost, late, invalid
         out[:n] = self._x[k]
         out[n:] = tail
-        return out
 
     def start(self, first: int) -> None:
         """Empty the batch; its next record is step ``first``'s."""

@@ -64,8 +64,17 @@ class LinkCounters:
         return {name: getattr(self, name) for name in _FIELDS}
 
     def copy(self) -> LinkCounters:
-        """An independent copy."""
-        return LinkCounters(*[getattr(self, name) for name in _FIELDS])
+        """An independent copy (every field named: an agent copies its counters at each step)."""
+        return LinkCounters(
+            self.received,
+            self.injected_drops,
+            self.lost,
+            self.late,
+            self.invalid,
+            self.gone,
+            self.back,
+            self.recovered,
+        )
 
 
 # field names, once: dataclasses.asdict deep-copies, which an agent's per-batch telemetry felt
