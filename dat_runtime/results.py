@@ -55,8 +55,10 @@ def final_figures(
     x_last: NDArray[np.float64],
     r_last: NDArray[np.float64],
     step: int,
+    x_star: NDArray[np.float64] | None = None,
 ) -> Final:
-    """Figures at one step from (M, N) samples of x^n and r."""
+    """Figures at one step from (M, N) samples of x^n and r; ``x_star``: lem4's last stage, if
+    already computed (``theory.lemma4(params)[-1]``)."""
     err = x_last - r_last.mean(axis=1, keepdims=True)  # (M, N)
     mean_err = err.mean(axis=0)
     eom = float(np.linalg.norm(mean_err))
@@ -64,7 +66,8 @@ def final_figures(
     proj = err @ (mean_err / eom) if eom > 0 else err[:, 0] * 0.0
     norms = np.linalg.norm(err, axis=1)
     r_tilde = np.linalg.norm(r_last - r_last.mean(axis=1, keepdims=True), axis=1)
-    x_star = theory.lemma4(params)[-1]
+    if x_star is None:
+        x_star = theory.lemma4(params)[-1]
     r_star = params.r_star
     m = x_last.shape[0]
     if m > 1:
@@ -123,9 +126,13 @@ def write(
     r: NDArray[np.float64],
     r_hat: NDArray[np.float64],
     stages: NDArray[np.float64] | None = None,
+    x_star: NDArray[np.float64] | None = None,
 ) -> None:
-    """Write summary.json and trace.parquet from (T, M, N) arrays (``stages``: (T, M, N, n))."""
-    write_summary(out, config=config, params=params, th=th, final=final, source=source)
+    """Write summary.json and trace.parquet from (T, M, N) arrays (``stages``: (T, M, N, n));
+    ``x_star`` as for :func:`final_figures`."""
+    write_summary(
+        out, config=config, params=params, th=th, final=final, source=source, x_star=x_star
+    )
     write_trace(out / "trace.parquet", x, r, r_hat, stages)
 
 
@@ -137,9 +144,12 @@ def write_summary(
     th: theory.Theory,
     final: Final,
     source: dict[str, Any],
+    x_star: NDArray[np.float64] | None = None,
 ) -> None:
-    """Write summary.json alone (a sweep's point directory holds no trace)."""
-    x_star = theory.lemma4(params)[-1]
+    """Write summary.json alone (a sweep's point directory holds no trace); ``x_star`` as for
+    :func:`final_figures`."""
+    if x_star is None:
+        x_star = theory.lemma4(params)[-1]
     summary = {
         "format": "dat-runtime/results",
         "format_version": FORMAT_VERSION,

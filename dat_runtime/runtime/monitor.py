@@ -7,12 +7,14 @@ the bound δ(k) = (α/β)^n ‖r̃(k)‖ — and writes ``summary.json`` and ``t
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.lib.format import open_memmap
 from numpy.typing import NDArray
 
 from dat_runtime import results
@@ -98,13 +100,26 @@ class _Totals:
 
 
 class TraceAssembler:
-    def __init__(self, params: Params, steps: int) -> None:
+    """Every (step, agent) record of one run (module docstring).
+
+    ``store``: a directory for the trace's arrays.  Without it they are anonymous memory that
+    grows with the run (doubling), about ``8·(n + 2) + 1`` bytes per (step, agent) recorded.
+    With it they are file-backed (``numpy`` memmaps of the whole run's size, sparse until
+    written): what has been recorded lives in the page cache, which the kernel writes back and
+    may reclaim, and the process's anonymous memory does not grow with the steps.  The files are
+    a scratch copy of what the journal holds; :meth:`discard` removes them.
+    """
+
+    def __init__(self, params: Params, steps: int, *, store: Path | None = None) -> None:
         self.params = params
         self.steps = steps
+        self._store = store
+        self._files: dict[str, NDArray[Any]] = {}
         # storage grows with the run (doubling), so a long run costs only what it has recorded
         self._alloc(min(steps, 1024))
         # each agent's counters summed over its processes (see _Totals)
-        self._totals = [_Totals(len(params.neighbours(i))) for i in range(params.n_agents)]
+        self._degrees = [len(params.neighbours(i)) for i in range(params.n_agents)]
+        self._totals = [_Totals(d) for d in self._degrees]
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
@@ -112,47 +127,88 @@ class TraceAssembler:
         # (the monitor asks for it several times a second; a scan would grow with the run)
         self._begin = np.zeros(params.n_agents, dtype=np.int64)
         self._end = np.zeros(params.n_agents, dtype=np.int64)
+        self._held_count = 0  # (step, agent) records held
         self.theory = theory.analyse(params)
         self._ratio_n = self.theory.ratio**params.stages
 
     def _alloc(self, rows: int) -> None:
         n_agents, n = self.params.n_agents, self.params.stages
         old = getattr(self, "have", None)
+        k = 0 if old is None else len(old)
+        if self._store is not None:  # file-backed: views of the first rows, filled as they grow
+            if not self._files:
+                self._store.mkdir(parents=True, exist_ok=True)
+                full = {"stages": (n,), "r": (), "r_hat": ()}
+                for name, tail in full.items():
+                    self._files[name] = open_memmap(
+                        self._store / f"{name}.npy", "w+", np.float64, (self.steps, n_agents, *tail)
+                    )
+                self._files["have"] = open_memmap(
+                    self._store / "have.npy", "w+", np.bool_, (self.steps, n_agents)
+                )
+            # plain ndarray views of the maps: indexing a memmap subclass costs several times more
+            f = {name: arr.view(np.ndarray) for name, arr in self._files.items()}
+            for name in ("stages", "r", "r_hat"):
+                f[name][k:rows] = np.nan
+            self.stages, self.r, self.r_hat = f["stages"][:rows], f["r"][:rows], f["r_hat"][:rows]
+            self.have = f["have"][:rows]  # a new file's zeros: False
+            return
         stages, r = np.full((rows, n_agents, n), np.nan), np.full((rows, n_agents), np.nan)
         r_hat, have = np.full((rows, n_agents), np.nan), np.zeros((rows, n_agents), dtype=bool)
         if old is not None:
-            k = len(old)
             stages[:k], r[:k], r_hat[:k], have[:k] = self.stages, self.r, self.r_hat, old
         self.stages, self.r, self.r_hat, self.have = stages, r, r_hat, have
+
+    def discard(self) -> None:
+        """Remove the file-backed store's files (the results are written; the journal keeps the
+        run).  The arrays stay readable; their disk space is freed once they are dropped."""
+        if self._store is None:
+            return
+        for name in self._files:
+            (self._store / f"{name}.npy").unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            self._store.rmdir()
 
     def add(self, agent: int, step: int, values: NDArray[np.float64]) -> int:
         """Store one telemetry batch starting at ``step``; returns how many (step, agent) records
         were new to it, 0 (and counted as rejected) if it does not belong to this run.  A record
         already held is kept and counted as a duplicate."""
+        if not 0 <= agent < self.params.n_agents:
+            self.rejected += 1
+            return 0
+        n = self.params.stages
         try:
-            degree = len(self.params.neighbours(agent)) if 0 <= agent < self.params.n_agents else 0
-            batch = telemetry.unpack(values, self.params.stages, degree)
+            rec, counts, links = telemetry.split(values, n, self._degrees[agent])
         except ValueError:
             self.rejected += 1
             return 0
-        k = len(batch.r)
-        if not (0 <= agent < self.params.n_agents and 0 <= step and step + k <= self.steps):
+        k = len(rec)
+        stop = step + k
+        if not (0 <= step and stop <= self.steps):
             self.rejected += 1
             return 0
-        if step + k > len(self.have):
-            self._alloc(min(self.steps, max(2 * len(self.have), step + k)))
-        rows = slice(step, step + k)
-        fresh = ~self.have[rows, agent]
-        self.duplicates += int(k - fresh.sum())
-        idx = np.arange(step, step + k)[fresh]
-        self.stages[idx, agent] = batch.x[fresh]
-        self.r[idx, agent] = batch.r[fresh]
-        self.r_hat[idx, agent] = batch.r_hat[fresh]
-        self.have[idx, agent] = True
-        counts = np.array([batch.counters[c] for c in telemetry.COUNTERS], dtype=np.int64)
-        self._totals[agent].take(step, k, counts, np.asarray(batch.links, dtype=np.int64))
-        self._track(agent, step, step + k)
-        return len(idx)
+        if stop > len(self.have):
+            self._alloc(min(self.steps, max(2 * len(self.have), stop)))
+        have = self.have[step:stop, agent]
+        if not have.any():  # the usual case: a batch seen for the first time
+            self.stages[step:stop, agent] = rec[:, :n]
+            self.r[step:stop, agent] = rec[:, n]
+            self.r_hat[step:stop, agent] = rec[:, n + 1]
+            have[:] = True
+            new = k
+        else:
+            fresh = ~have
+            idx = np.arange(step, stop)[fresh]
+            new = len(idx)
+            self.duplicates += k - new
+            self.stages[idx, agent] = rec[fresh, :n]
+            self.r[idx, agent] = rec[fresh, n]
+            self.r_hat[idx, agent] = rec[fresh, n + 1]
+            self.have[idx, agent] = True
+        self._held_count += new
+        self._totals[agent].take(step, k, counts, links)
+        self._track(agent, step, stop)
+        return new
 
     def _track(self, i: int, first: int, stop: int) -> None:
         """Steps ``first`` … ``stop`` − 1 of agent i are held now: move its newest run."""
@@ -252,7 +308,7 @@ class TraceAssembler:
 
     def missing(self) -> int:
         """(step, agent) records of the whole run not received (yet)."""
-        return self.steps * self.params.n_agents - int(self.have.sum())
+        return self.steps * self.params.n_agents - self._held_count
 
     def missing_ranges(self, most: int = 3) -> str:
         """Which steps are missing, per agent ("agent 2: 250-259, 300-309"; at most ``most``
@@ -285,10 +341,12 @@ class TraceAssembler:
         upto = int(reported[-1]) + 1 if reported.size else 0
         every = np.flatnonzero(self.have[:upto].all(axis=1))  # a restarted agent leaves a gap
         k = int(every[-1]) if every.size else 0
+        x_star = theory.lemma4(self.params)[-1]  # once: a dense eigendecomposition for N ≤ 2,000
         final = results.final_figures(
-            self.params, self.theory, self.stages[k : k + 1, :, -1], self.r[k : k + 1], k
+            self.params, self.theory, self.stages[k : k + 1, :, -1], self.r[k : k + 1], k, x_star
         )
-        network = {c: self.counters[:, idx].tolist() for idx, c in enumerate(telemetry.COUNTERS)}
+        counters = self.counters
+        network = {c: counters[:, idx].tolist() for idx, c in enumerate(telemetry.COUNTERS)}
         links = [
             {
                 "receiver": i,
@@ -321,6 +379,7 @@ class TraceAssembler:
             r=self.r[:upto, None, :],
             r_hat=self.r_hat[:upto, None, :],
             stages=st[:, None] if all_stages else None,
+            x_star=x_star,
         )
         return final
 

@@ -80,6 +80,10 @@ LINGER_S = 5.0
 REPORT_EVERY_S = 0.25
 """Progress and the dashboard are updated at most this often."""
 
+STORE_NAME = ".monitor-trace"
+"""The directory in ``out`` that holds the trace's file-backed arrays while the monitor runs
+(:class:`~.monitor.TraceAssembler`'s ``store``); removed once the results are written."""
+
 
 class LiveView(Protocol):
     """Something that shows the run as it comes in: the Rerun dashboard
@@ -135,7 +139,7 @@ class Monitor:
         self.rt = cfg.runtime
         keys.validate_run(self.rt.run)
         self.steps = cfg.run.steps
-        self.asm = TraceAssembler(params, self.steps)
+        self.asm = TraceAssembler(params, self.steps, store=out / STORE_NAME)
         self.announce, self.idle_timeout_s, self.all_stages = announce, idle_timeout_s, all_stages
         self.resume, self.progress, self.dashboard = resume, progress, dashboard
         self.hb = open_heartbeat(heartbeat, heartbeat_s, role="monitor", steps=self.steps)
@@ -229,6 +233,12 @@ class Monitor:
             subscriber_detection=True,
         )
         self._token = session.liveliness().declare_token(keys.monitor_alive(run))
+        # each agent's telemetry key as a resource of this session: Zenoh then routes a sample
+        # by the route cached on its resource instead of matching its key against every
+        # declaration it knows (thousands with a thousand agents)
+        self._kes = [
+            session.declare_keyexpr(keys.telemetry(run, i)) for i in range(self.asm.params.n_agents)
+        ]
         self.acks = Acks(session, self.journal, self.asm, run, self.run_id)
         self.refill = Refill(session, self.asm, run, self._inbox.put)
         if self.announce:
@@ -439,6 +449,7 @@ class Monitor:
             },
             all_stages=self.all_stages,
         )
+        asm.discard()  # the results are safe: the trace's scratch files go
         view = self._view
         if view is not None:  # after the results are safe: the dashboard can only fail on its own
             try:

@@ -120,11 +120,16 @@ def take_telemetry(
 ) -> Record | None:
     """Take one telemetry sample; returns its journal record if it brought anything new.  A
     sample stamped before ``started`` (this monitor's start) comes from an agent's cache."""
-    try:
-        agent = keys.agent_of(str(sample.key_expr), run)
-    except (CodecError, ConfigError):
-        asm.rejected += 1
-        return None
+    key = str(sample.key_expr)
+    agent = _AGENT_OF.get((run, key))
+    if agent is None:
+        try:
+            agent = keys.agent_of(key, run)
+        except (CodecError, ConfigError):
+            asm.rejected += 1
+            return None
+        if agent < asm.params.n_agents and len(_AGENT_OF) < _AGENT_OF_MAX:
+            _AGENT_OF[(run, key)] = agent
     payload = sample.payload.to_bytes()
     fresh = take_payload(asm, payload, agent, run_id, steps)
     if not fresh:
@@ -135,6 +140,10 @@ def take_telemetry(
         flags = RECOVERED
         tally.recovered += fresh
     return Record(agent, flags, payload)
+
+
+_AGENT_OF: dict[tuple[str, str], int] = {}  # (run, telemetry key) -> agent, for valid agents
+_AGENT_OF_MAX = 1 << 20
 
 
 class Acks:
@@ -149,6 +158,7 @@ class Acks:
         self._session, self._journal, self._asm = session, journal, asm
         self._run, self._run_id = run, run_id
         self._sent = np.zeros((asm.params.n_agents, 2), dtype=np.int64)
+        self._keys: dict[int, str] = {}  # agent -> its ack key
         self._last, self._last_all = 0.0, 0.0
 
     def send(self, now: float, *, force: bool = False) -> None:
@@ -159,22 +169,23 @@ class Acks:
         every = force or now - self._last_all > 1.0
         if every:
             self._last_all = now
-        todo = [
-            i
-            for i in range(len(held))
-            if held[i] > 0 and (every or (begin[i], held[i]) != tuple(self._sent[i]))
-        ]
-        if not todo:
+        todo = held > 0
+        if not every:
+            todo &= (begin != self._sent[:, 0]) | (held != self._sent[:, 1])
+        agents = np.flatnonzero(todo).tolist()
+        if not agents:
             return
         self._journal.sync()  # a receipt only for what is on disk
-        n = self._asm.params.stages
-        for i in todo:
-            self._session.put(
-                keys.ack(self._run, i),
-                codec.encode(codec.Kind.ACK, self._run_id, i, int(held[i]), n, [begin[i]]),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            self._sent[i] = (begin[i], held[i])
+        n, run, run_id = self._asm.params.stages, self._run, self._run_id
+        block = zenoh.CongestionControl.BLOCK
+        for i, b, h in zip(agents, begin[agents].tolist(), held[agents].tolist(), strict=True):
+            key = self._keys.get(i)
+            if key is None:
+                key = self._keys[i] = keys.ack(run, i)
+            payload = codec.encode(codec.Kind.ACK, run_id, i, h, n, [float(b)])
+            self._session.put(key, payload, congestion_control=block)
+        self._sent[agents, 0] = begin[agents]
+        self._sent[agents, 1] = held[agents]
 
 
 class Refill:
@@ -223,10 +234,9 @@ class Refill:
             return
         self._next = now + 0.25
         begin, _ = self._asm.held()
-        for i, b in enumerate(int(b) for b in begin):
-            if b == 0:  # held from step 0 on, without a hole (or nothing yet)
-                self._seen.pop(i, None)
-                continue
+        for i in [i for i in self._seen if begin[i] == 0]:  # held from step 0 on now
+            del self._seen[i]
+        for i, b in zip(np.flatnonzero(begin).tolist(), begin[begin != 0].tolist(), strict=True):
             seen, since = self._seen.setdefault(i, (b, now))
             if seen != b:
                 self._seen[i] = (b, now)

@@ -37,6 +37,7 @@ __all__ = [
     "pack",
     "Recorder",
     "Batch",
+    "split",
     "unpack",
 ]
 
@@ -138,24 +139,37 @@ class Batch:
     links: NDArray[np.int64]  # (d, 3): delivered, injected_drops, lost per neighbour
 
 
-def unpack(values: NDArray[np.float64], stages: int, degree: int = 0) -> Batch:
-    """Split a telemetry payload of an agent with ``degree`` neighbours; raises ValueError if its
-    length does not fit."""
+def split(
+    values: NDArray[np.float64], stages: int, degree: int = 0
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """A telemetry payload of an agent with ``degree`` neighbours as views and small arrays:
+    the (K, n + 2) records (a view of ``values``), the :data:`COUNTERS` and the (d, 3)
+    :data:`LINK_COUNTERS`; raises ValueError as :func:`unpack` does."""
     size = record_size(stages)
     extra = len(COUNTERS) + len(LINK_COUNTERS) * degree
     body = len(values) - extra
     if body < size or body % size:
         raise ValueError(f"telemetry has {len(values)} values, not K·{size} + {extra}")
-    rec = np.asarray(values[:body]).reshape(-1, size)
-    tail = np.asarray(values[body : body + len(COUNTERS)])
-    link_values = np.asarray(values[body + len(COUNTERS) :])
-    for part in (tail, link_values):
-        if not np.all(np.isfinite(part)) or np.any(part < 0):
-            raise ValueError("telemetry counters must be finite and non-negative")
+    tail = values[body:]
+    # min: a NaN or a negative value fails it; sum: an infinite one
+    if tail.size and not (tail.min() >= 0 and tail.sum() < np.inf):
+        raise ValueError("telemetry counters must be finite and non-negative")
+    counts = tail.astype(np.int64)
+    return (
+        values[:body].reshape(-1, size),
+        counts[: len(COUNTERS)],
+        counts[len(COUNTERS) :].reshape(degree, len(LINK_COUNTERS)),
+    )
+
+
+def unpack(values: NDArray[np.float64], stages: int, degree: int = 0) -> Batch:
+    """Split a telemetry payload of an agent with ``degree`` neighbours; raises ValueError if its
+    length does not fit."""
+    rec, counts, links = split(np.asarray(values), stages, degree)
     return Batch(
         x=rec[:, :stages].copy(),
         r=rec[:, stages].copy(),
         r_hat=rec[:, stages + 1].copy(),
-        counters={c: int(v) for c, v in zip(COUNTERS, tail, strict=True)},
-        links=link_values.reshape(degree, len(LINK_COUNTERS)).astype(np.int64),
+        counters={c: int(v) for c, v in zip(COUNTERS, counts, strict=True)},
+        links=links,
     )
