@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +41,10 @@ __all__ = [
     "take_payload",
     "take_telemetry",
 ]
+
+_STEP_AT = 24  # the header's u64 step, then u32 count, u32 reserved, then the values
+_STEP = struct.Struct("<Q")
+_ACK_TAIL = struct.Struct("<IId")  # count (1), reserved (0), the value b
 
 ACK_EVERY_S = 0.2
 """The monitor's receipts go out at most this often (each is an fsync of the journal and a put per
@@ -158,8 +163,17 @@ class Acks:
         self._session, self._journal, self._asm = session, journal, asm
         self._run, self._run_id = run, run_id
         self._sent = np.zeros((asm.params.n_agents, 2), dtype=np.int64)
-        self._keys: dict[int, str] = {}  # agent -> its ack key
+        # agent -> its ack key and the first 24 bytes of its ack payload (magic … run id)
+        self._heads: dict[int, tuple[str, bytes]] = {}
         self._last, self._last_all = 0.0, 0.0
+
+    def _head(self, i: int) -> tuple[str, bytes]:
+        """Agent i's ack key and the fixed part of its ack header (every field before the step,
+        docs/wire-format.md), from the codec's own encoding."""
+        n = self._asm.params.stages
+        head = codec.encode(codec.Kind.ACK, self._run_id, i, 0, n, [0.0])[:_STEP_AT]
+        self._heads[i] = (keys.ack(self._run, i), head)
+        return self._heads[i]
 
     def send(self, now: float, *, force: bool = False) -> None:
         if not force and now - self._last < ACK_EVERY_S:
@@ -176,13 +190,10 @@ class Acks:
         if not agents:
             return
         self._journal.sync()  # a receipt only for what is on disk
-        n, run, run_id = self._asm.params.stages, self._run, self._run_id
         block = zenoh.CongestionControl.BLOCK
         for i, b, h in zip(agents, begin[agents].tolist(), held[agents].tolist(), strict=True):
-            key = self._keys.get(i)
-            if key is None:
-                key = self._keys[i] = keys.ack(run, i)
-            payload = codec.encode(codec.Kind.ACK, run_id, i, h, n, [float(b)])
+            key, head = self._heads.get(i) or self._head(i)
+            payload = head + _STEP.pack(h) + _ACK_TAIL.pack(1, 0, b)
             self._session.put(key, payload, congestion_control=block)
         self._sent[agents, 0] = begin[agents]
         self._sent[agents, 1] = held[agents]
