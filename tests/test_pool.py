@@ -10,6 +10,7 @@ import json
 import os
 import signal
 import subprocess
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,10 @@ from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.pool_core import PoolCore
 from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
-from dat_runtime.transport import keys
+from dat_runtime.transport import codec, keys, pooled
 from dat_runtime.transport.ids import parse_ids, pool_ids, process_slices, slices, span
+from dat_runtime.transport.neighbours import Neighbours
+from dat_runtime.transport.pooled import PooledTransport, telemetry_payloads
 from dat_runtime.transport.shim import GilbertElliott
 
 from .conftest import paper, stop, wait_for
@@ -57,6 +60,55 @@ def _injected_drops(params: Params, seed: int, steps: int) -> list[int]:
 def _agents_reported(stderr: str) -> list[str]:
     """The first words after ``agent`` of each agent process's closing line."""
     return sorted(x.split(":")[0] for x in stderr.splitlines() if " steps at " in x)
+
+
+# -- the pool's wire ------------------------------------------------------------------------------
+
+
+def test_a_pools_telemetry_payloads_are_each_agents_own_encoding() -> None:
+    """The K telemetry payloads built in one buffer are, byte for byte, what codec.encode makes of
+    each agent's values (its records, its counters, its links' rows), NaN included."""
+    rng = np.random.default_rng(5)
+    b, n, degree = 3, 4, np.array([2, 0, 3, 1])
+    k, w = len(degree), n + 2
+    records = rng.normal(size=(b, k, w))
+    records[1, 2, n] = np.nan  # an unknown reference
+    tails = rng.integers(0, 50, size=(k, 5)).astype(np.float64)
+    links = rng.integers(0, 50, size=(int(degree.sum()), 3)).astype(np.float64)
+    agents, run_id, first = [3, 7, 8, 20], codec.run_id("r"), 41
+    got = telemetry_payloads(run_id, agents, n, first, records, tails, links, degree)
+    bounds = np.concatenate([[0], np.cumsum(degree)])
+    for r, i in enumerate(agents):
+        values = np.concatenate(
+            [records[:, r].ravel(), tails[r], links[bounds[r] : bounds[r + 1]].ravel()]
+        )
+        assert got[r] == codec.encode(codec.Kind.TELEMETRY, run_id, i, first, n, values)
+
+
+def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_invalid() -> None:
+    """PooledTransport._take_messages (one numpy pass) hands the rules the same events as decoding
+    each payload with the codec: valid ones kept for their step, the rest counted invalid."""
+    run_id, n = codec.run_id("r"), 3
+    rules = Neighbours([1, 2, 3], run_id=run_id, n=n, now=0.0, timeout=1.0)
+    rules.begin(5, 0.0)
+    good = codec.encode_prediction(run_id, 1, 5, [1.0, 2.0, 3.0])
+    wrong_sender = codec.encode_prediction(run_id, 3, 5, [1.0, 2.0, 3.0])
+    not_finite = codec.encode_prediction(run_id, 2, 5, [1.0, np.inf, 3.0])
+    short = good[:-8]
+    ahead = codec.encode_prediction(run_id, 3, 6, [4.0, 5.0, 6.0])
+    pool = PooledTransport.__new__(PooledTransport)  # its decoding only, no session
+    pool._rules = rules
+    pool._size = codec.payload_size(n)
+    pool._wire = np.zeros(1, dtype=[("h", pooled._HEADER), ("v", "<f8", (n,))])
+    pool._zero = np.frombuffer(good, dtype=pool._wire.dtype).copy()
+    pool._raw = deque([(1, good), (2, wrong_sender), (2, not_finite), (2, short), (3, ahead)])
+    taken = pool._take_messages(5)
+    assert taken == {1}
+    assert not pool._raw
+    nb = rules.nb
+    assert list(nb[1].pending[5]) == [1.0, 2.0, 3.0] and nb[1].counters.invalid == 0
+    assert nb[2].counters.invalid == 3 and not nb[2].pending
+    assert list(nb[3].pending[6]) == [4.0, 5.0, 6.0] and nb[3].counters.invalid == 0
 
 
 # -- id sets -------------------------------------------------------------------------------------

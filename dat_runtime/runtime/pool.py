@@ -34,6 +34,7 @@ from dat_runtime.runtime.agent_process import (
 from dat_runtime.runtime.clock import Clock, Realtime
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
 from dat_runtime.runtime.pool_core import PoolCore
+from dat_runtime.runtime.protocol import say
 from dat_runtime.runtime.session import open_session, session_mode
 from dat_runtime.runtime.telemetry import COUNTERS
 from dat_runtime.transport import keys
@@ -150,16 +151,14 @@ class _Links:
 
     def table(self) -> dict[str, NDArray[np.int64]]:
         """Every counter per link, in the pool's link order."""
-        remote = self.transport.counters()
         names = LinkCounters.__slots__
-        per_sender = {
-            name: np.asarray([getattr(remote[j], name) for j in self.transport.neighbours] or [0])
-            for name in names
-        }
+        per_sender = self.transport.counter_table()  # (R, counters)
+        if not len(per_sender):
+            per_sender = np.zeros((1, len(names)), dtype=np.int64)
         out = {}
-        for name in names:
+        for c, name in enumerate(names):
             local = self.collected if name == "received" else 0
-            out[name] = np.where(self.remote, per_sender[name][self.remote_of], local)
+            out[name] = np.where(self.remote, per_sender[self.remote_of, c], local)
         out["injected_drops"] = out["injected_drops"] + self.injected
         return out
 
@@ -193,7 +192,6 @@ def run_pool(
     present = np.zeros(len(transport.neighbours), dtype=bool)
     rows = np.empty((telemetry_every, k, n + 2))
     count, first = 0, start
-    bounds = np.concatenate([[0], np.cumsum(core.degree)]).tolist()
 
     def send() -> None:
         table = links.table()
@@ -202,22 +200,19 @@ def run_pool(
         per_link = np.stack(
             [links.delivered, table["injected_drops"], table["lost"]], axis=1
         ).astype(np.float64)
-        body = rows[:count]
-        for r, i in enumerate(ids):
-            values = np.concatenate(
-                [body[:, r, :].ravel(), tails[r], per_link[bounds[r] : bounds[r + 1]].ravel()]
-            )
-            transport.publish_telemetry_of(i, first, values)
+        transport.publish_telemetry_all(first, rows[:count], tails, per_link, core.degree)
 
     done = start
     warmup = start + min(100, (steps - start) // 10)
     t_warm, cpu_warm, rss_warm = time.perf_counter(), time.thread_time(), float("nan")
+    all_warm = time.process_time()
     beat = heartbeat.step if heartbeat is not None else None
     deadline = clock.deadline
     try:
         for m in clock.steps(steps, start):
             if m == warmup:
                 t_warm, cpu_warm, rss_warm = time.perf_counter(), time.thread_time(), rss_mb()
+                all_warm = time.process_time()
             x_hat = core.predict(m)  # eq4-4, eq4-2, eq4-3
             transport.publish_all(m, x_hat)
             if beat is not None:
@@ -242,6 +237,11 @@ def run_pool(
     timed = done - warmup
     rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")
     cpu = 1e6 * (time.thread_time() - cpu_warm) / timed if timed > 0 else float("nan")
+    if timed > 0:  # every thread: Zenoh's callbacks and sending too
+        say(
+            f"agents {span(ids)}: {1e6 * (time.process_time() - all_warm) / timed:.0f} µs CPU "
+            "per step over all threads of the process"
+        )
     table = links.table()
     total = LinkCounters(*[int(table[name].sum()) for name in LinkCounters.__slots__])
     by_sender: dict[str, dict[str, int]] = {}

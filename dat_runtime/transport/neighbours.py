@@ -227,6 +227,12 @@ class Neighbours:
         """A payload on j's prediction key."""
         self._take(j, payload, now, answer=False)
 
+    def message_decoded(self, j: int, step: int, values: NDArray[np.float64], now: float) -> None:
+        """A payload on j's prediction key that the transport has already decoded and validated
+        (as :func:`codec.decode_prediction` does, with a window of 2^62 around :attr:`step`):
+        the same event as :meth:`message`, without decoding it again."""
+        self._accept(self.nb[j], step, values, now, answer=False)
+
     def answer(self, j: int, payload: bytes, now: float) -> None:
         """One payload of j's answer to a query (kept: :meth:`start_at` takes it again)."""
         self.nb[j].last_answers.append(payload)
@@ -239,40 +245,45 @@ class Neighbours:
 
     def _take(self, j: int, payload: bytes, now: float, *, answer: bool) -> None:
         s = self.nb[j]
-        c = s.counters
         try:
             msg = codec.decode_prediction(
                 payload, run=self._run_id, sender=j, step=self.step, window=2**62, n=self._n
             )
         except CodecError:
-            c.invalid += 1
+            s.counters.invalid += 1
             return
+        self._accept(s, msg.step, msg.values, now, answer=answer)
+
+    def _accept(
+        self, s: Neighbour, step: int, values: NDArray[np.float64], now: float, *, answer: bool
+    ) -> None:
+        """A valid prediction of j for ``step``, on its key or (``answer``) from its answer."""
         if not answer:  # progress: an answer says where j is, not that j moves on
             s.heard = now
-        elif s.in_step and msg.step >= self.step + 2:
+        elif s.in_step and step >= self.step + 2:
             # neighbours in step are at most one step apart (each needs the other's message to
             # move on): j, by its own account, has given up on us, so it is out of step
             s.leave_step()
-        if s.newest is None or msg.step > s.newest:
-            s.newest = msg.step
-        if self._final_step is not None and msg.step >= self._final_step:
+        if s.newest is None or step > s.newest:
+            s.newest = step
+        if self._final_step is not None and step >= self._final_step:
             s.finished = True
-        if abs(msg.step - self.step) > self._window:
+        if abs(step - self.step) > self._window:
             # too far from this step to keep: from an in-step neighbour it cannot be one of its
             # messages (invalid); from one out of step it still tells where j is
             if s.in_step and not answer:
-                c.invalid += 1
-            elif msg.step < self.step and not answer:
-                c.late += 1
-        elif msg.step < self.step or msg.step in s.pending:
+                s.counters.invalid += 1
+            elif step < self.step and not answer:
+                s.counters.late += 1
+        elif step < self.step or step in s.pending:
             # an answer we asked for is no duplicate the network made, nor is the copy on the key
             # of a message we already took from an answer
-            if not answer and not self._was_answered(s, msg.step):
-                c.late += 1
+            if not answer and not self._was_answered(s, step):
+                s.counters.late += 1
         else:
-            s.pending[msg.step] = msg.values
+            s.pending[step] = values
             if answer:
-                s.recovered.add(msg.step)
+                s.recovered.add(step)
 
     @staticmethod
     def _was_answered(s: Neighbour, step: int) -> bool:
@@ -362,9 +373,11 @@ class Neighbours:
                 elif s.newest is None or s.newest <= step:  # j is not known to be further
                     s.in_step = True
             inbox[j] = values
-            for m in [m for m in s.pending if m < step]:
-                del s.pending[m]
-            s.recovered.intersection_update(s.pending)
+            if s.pending:  # most often empty here: nothing to forget
+                for m in [m for m in s.pending if m < step]:
+                    del s.pending[m]
+            if s.recovered:
+                s.recovered.intersection_update(s.pending)
         self.step = step + 1
         self._waiting = ()
         return inbox

@@ -24,7 +24,7 @@ any link.
 from __future__ import annotations
 
 import math
-import queue
+import operator
 import threading
 import time
 from collections import deque
@@ -38,13 +38,15 @@ from numpy.typing import NDArray
 
 from dat_runtime.errors import CodecError, ConfigError, TransportError
 from dat_runtime.transport import codec, keys
-from dat_runtime.transport.base import Inbox
+from dat_runtime.transport.base import Inbox, LinkCounters
 from dat_runtime.transport.ids import span
 from dat_runtime.transport.neighbours import ANSWER_DEPTH, Neighbours
 from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
 from dat_runtime.transport.zenoh_transport import ZenohTransport
 
-__all__ = ["PooledTransport"]
+__all__ = ["ACK_POLL", "PooledTransport", "telemetry_payloads"]
+
+ACK_POLL = 0.05  # seconds between two looks at the monitor's receipts while a pool waits for them
 
 _HEADER = np.dtype(
     [
@@ -61,6 +63,7 @@ _HEADER = np.dtype(
     ]
 )
 assert _HEADER.itemsize == codec.HEADER_SIZE
+_COUNTS = operator.attrgetter(*LinkCounters.__slots__)
 
 
 class PooledTransport(ZenohTransport):
@@ -123,7 +126,12 @@ class PooledTransport(ZenohTransport):
             vanished_wait=vanished_wait,
         )
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
-        self._inbox: queue.SimpleQueue[tuple[int, bytes] | None] = queue.SimpleQueue()
+        # (j, payload) of each remote prediction, appended by the subscribers' callbacks (Zenoh
+        # threads), which wake collect only once the queue holds ``_wake_at`` payloads (as many as
+        # it still waits for); a liveliness change or an answer wakes it at once
+        self._raw: deque[tuple[int, bytes]] = deque()
+        self._wake = threading.Event()
+        self._wake_at = 1
         self._live_queue: deque[zenoh.Sample] = deque()
         self._inbox_cap = capacity * max(1, len(remote))
         self._ask_every = float(ask_every)
@@ -139,6 +147,8 @@ class PooledTransport(ZenohTransport):
         h["magic"], h["version"], h["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.PREDICTION
         h["agent"], h["n"], h["run"], h["count"] = ids, n, self._run_id, n
         self._size = self._wire.dtype.itemsize
+        self._zero = np.zeros(1, dtype=self._wire.dtype)  # a well-formed prediction's fixed fields
+        self._zero["h"] = self._wire["h"][0]
         self._pubs: dict[int, Any] = {}
         self._tel_pubs: dict[int, Any] = {}
         self._ack_subs: dict[int, Any] = {}
@@ -253,35 +263,49 @@ class PooledTransport(ZenohTransport):
             timestamp=self._session.new_timestamp(),
         )
 
+    def publish_telemetry_all(
+        self,
+        first: int,
+        records: NDArray[np.float64],
+        tails: NDArray[np.float64],
+        links: NDArray[np.float64],
+        degree: NDArray[np.int64],
+    ) -> None:
+        """Publish every hosted agent's telemetry batch from step ``first``
+        (:func:`telemetry_payloads`), each on its own key with its own timestamp, as
+        :meth:`publish_telemetry_of` would."""
+        payloads = telemetry_payloads(
+            self._run_id, self.agents, self._n, first, records, tails, links, degree
+        )
+        stamp, pubs = self._session.new_timestamp, self._tel_pubs
+        for i, payload in zip(self.agents, payloads, strict=True):
+            pubs[i].put(payload, timestamp=stamp())
+
     def publish_telemetry(self, step: int, values: NDArray[np.float64]) -> None:
         """Not for a pool: telemetry is per hosted agent (:meth:`publish_telemetry_of`)."""
         raise TransportError("a pool publishes telemetry per agent (publish_telemetry_of)")
 
     def collect(self, step: int, deadline: float | None = None) -> Inbox:
         """Remote neighbours' step-``step`` predictions (lockstep, or realtime with a deadline):
-        :meth:`ZenohTransport.collect`'s rules, decided by the same state machine, which is
-        ticked when the last awaited message is in, on a liveliness change or an answer, and
-        otherwise at most every ``recheck`` seconds (not after every message: a tick looks at
-        every remote neighbour, and a pool has many)."""
+        :meth:`ZenohTransport.collect`'s rules, decided by the same state machine.  The queued
+        payloads are decoded together (:meth:`_take_messages`); the rules are ticked when the last
+        awaited message is in, on a liveliness change or an answer, at the deadline, and otherwise
+        at most every ``recheck`` seconds (a tick looks at every awaited remote neighbour)."""
         if self._closed:
             raise TransportError("collect on a closed transport")
-        rules, nb, inbox = self._rules, self._rules.nb, self._inbox
+        rules, nb, raw, wake = self._rules, self._rules.nb, self._raw, self._wake
         rules.begin(step, time.monotonic(), deadline)
         missing = {j for j in self._neighbours if step not in nb[j].pending}
+        awaited = len(missing)
         event, ticked = True, -math.inf
         while True:
             # liveliness first, then the queue: a message sent just before its sender's exit is
             # still taken
+            event = event or bool(self._live_queue) or bool(self._answers)
             self._poll_liveliness()
             self._take_answers()
-            for _ in range(inbox.qsize()):  # one consumer: all of these are there
-                item = inbox.get_nowait()
-                if item is None:
-                    event = True
-                else:
-                    rules.message(*item, time.monotonic())
-                    if step in nb[item[0]].pending:
-                        missing.discard(item[0])
+            if raw:
+                missing -= self._take_messages(step)
             now = time.monotonic()
             late = deadline is not None and now >= deadline
             if event or late or not missing or now - ticked >= self._recheck:
@@ -289,21 +313,65 @@ class PooledTransport(ZenohTransport):
                 self._send(decision.asks)
                 if decision.done:
                     break
-                event, ticked = False, now
+                event, ticked, awaited = False, now, len(decision.waiting)
             wait = self._recheck - (now - ticked)
             if deadline is not None:
                 wait = min(wait, deadline - now)
-            try:  # until something arrives (or a timer may have run out)
-                item = inbox.get(timeout=max(wait, 0.0))
-            except queue.Empty:
+            # sleep until the queue holds as many payloads as are awaited (the callbacks count),
+            # a liveliness change or an answer, or a timer may have run out
+            self._wake_at = max(1, min(len(missing), awaited))
+            wake.clear()
+            if len(raw) >= self._wake_at or self._live_queue or self._answers:
                 continue
-            if item is None:
-                event = True
-            else:
-                rules.message(*item, time.monotonic())
-                if step in nb[item[0]].pending:
-                    missing.discard(item[0])
+            wake.wait(max(wait, 0.0))
         return rules.end()
+
+    def _take_messages(self, step: int) -> set[int]:
+        """Feed every queued payload to the rules, in arrival order, decoded in one numpy pass
+        over those of a prediction's size (any that fails a check of :func:`codec.decode` goes
+        to the rules as it came, which count it ``invalid``); returns the senders whose
+        step-``step`` message is now pending."""
+        raw, rules = self._raw, self._rules
+        items = [raw.popleft() for _ in range(len(raw))]  # one consumer: all of these are there
+        size, zero = self._size, self._zero[0]
+        fit = [len(p) == size for _, p in items]
+        good = [p for (_, p), f in zip(items, fit, strict=True) if f]
+        ok: list[bool] = []
+        batch = None
+        if good:
+            batch = np.frombuffer(b"".join(good), dtype=self._wire.dtype)
+            h, zh = batch["h"], zero["h"]
+            senders = np.asarray([j for (j, _), f in zip(items, fit, strict=True) if f])
+            valid = (
+                (h["magic"] == zh["magic"])
+                & (h["version"] == zh["version"])
+                & (h["kind"] == zh["kind"])
+                & (h["flags"] == 0)
+                & (h["reserved"] == 0)
+                & (h["n"] == zh["n"])
+                & (h["count"] == zh["count"])
+                & (h["run"] == zh["run"])
+                & (h["agent"] == senders)
+                & (h["step"] <= np.uint64(step + 2**62))
+                & np.isfinite(batch["v"]).all(axis=1)
+            )
+            ok = valid.tolist()
+            steps = h["step"].tolist()
+            values = batch["v"]
+        now = time.monotonic()
+        taken: set[int] = set()
+        r = 0
+        for (j, payload), f in zip(items, fit, strict=True):
+            if f and ok[r]:
+                m = steps[r]
+                rules.message_decoded(j, m, values[r], now)
+                if m == step:
+                    taken.add(j)
+            else:
+                rules.message(j, payload, now)
+            r += f
+        nb = rules.nb
+        return {j for j in taken if step in nb[j].pending}
 
     def collect_into(
         self,
@@ -316,13 +384,10 @@ class PooledTransport(ZenohTransport):
         deadline) into ``out`` (R, n) in the order of :attr:`neighbours`; ``present`` (R,) says
         which arrived."""
         inbox = self.collect(step, deadline)
-        for c, j in enumerate(self._neighbours):
-            x_j = inbox[j]
-            if x_j is None:
-                present[c] = False
-            else:
-                present[c] = True
-                out[c] = x_j
+        got = [inbox[j] for j in self._neighbours]
+        present[:] = [x is not None for x in got]
+        if got:
+            out[present] = [x for x in got if x is not None] or np.empty((0, out.shape[1]))
 
     # -- the monitor's receipts ------------------------------------------------------------------
 
@@ -350,7 +415,50 @@ class PooledTransport(ZenohTransport):
         """The fewest steps the monitor holds of any hosted agent."""
         return min(self.acknowledged_of(i, first) for i in self.agents)
 
+    def wait_acknowledged(self, steps: int, timeout: float, first: int = 0) -> int:
+        """Wait until the monitor holds ``steps`` steps from step ``first`` on of every hosted
+        agent, at most ``timeout`` s; returns the fewest it holds of any.  The acks are read every
+        ``ACK_POLL`` seconds, only those of the agents not yet held in full, and then all again
+        before returning (a pool has many agents; this process's cores are shared with the
+        monitor it waits for)."""
+        end = time.monotonic() + timeout
+        left = list(self.agents)
+        while True:
+            left = [i for i in left if self.acknowledged_of(i, first) < steps]
+            if not left:
+                left = [i for i in self.agents if self.acknowledged_of(i, first) < steps]
+                if not left:
+                    break
+            if time.monotonic() >= end:
+                break
+            time.sleep(ACK_POLL)
+        return min(self.acknowledged(first), steps)
+
+    def counter_table(self) -> NDArray[np.int64]:
+        """The per-sender counters (:class:`LinkCounters`' fields, in their order), one row per
+        remote neighbour in the order of :attr:`neighbours`: shape (R, 8)."""
+        nb = self._rules.nb
+        rows = [_COUNTS(nb[j].counters) for j in self._neighbours]
+        return np.asarray(rows, dtype=np.int64).reshape(len(rows), len(LinkCounters.__slots__))
+
     # -- internals -------------------------------------------------------------------------------
+
+    def _on_prediction(self, j: int) -> Any:
+        """The callback of remote neighbour j's prediction subscriber (a Zenoh thread): queue the
+        payload; wake collect once as many are queued as it waits for."""
+        raw, cap, wake = self._raw, self._inbox_cap, self._wake
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            while len(raw) >= cap and not self._closed:
+                time.sleep(0.001)  # back-pressure: hold the delivering thread until collect takes
+            raw.append((j, sample.payload.to_bytes()))
+            if len(raw) >= self._wake_at and not wake.is_set():
+                wake.set()
+
+        return on_sample
+
+    def _wake_collect(self) -> None:
+        self._wake.set()
 
     def _answer_for(self, agent: int) -> Any:
         latest, key = self._latest_of[agent], keys.latest(self._run, agent)
@@ -374,6 +482,55 @@ class PooledTransport(ZenohTransport):
         undeclare(getattr(self, "_live_sub", None))
         if self._own_session:
             self._session.close()
+
+
+def telemetry_payloads(
+    run_id: int,
+    agents: Sequence[int],
+    n: int,
+    first: int,
+    records: NDArray[np.float64],
+    tails: NDArray[np.float64],
+    links: NDArray[np.float64],
+    degree: NDArray[np.int64],
+) -> list[bytes]:
+    """The telemetry payloads of K agents for the B steps from ``first`` (the layout of
+    :mod:`dat_runtime.runtime.telemetry`), built in one buffer: agent r's is
+    ``codec.encode(TELEMETRY, run_id, agents[r], first, n, values_r)`` with ``values_r`` its B
+    records ``records[:, r]`` (B, K, w), its counters ``tails[r]`` (K, 5) and the rows of
+    ``links`` (L, 3) of its ``degree[r]`` links (the links are sorted by receiver)."""
+    b, k, w = records.shape
+    degree = np.asarray(degree, dtype=np.int64)
+    words = 5  # the 40-byte header, in 8-byte words
+    count = b * w + tails.shape[1] + links.shape[1] * degree
+    size = words + count
+    offset = np.concatenate([[0], np.cumsum(size)[:-1]])
+    buf = np.empty(int(size.sum()), dtype=np.int64)  # bit patterns: NaN payloads stay as they are
+    head = np.zeros(k, dtype=_HEADER)
+    head["magic"], head["version"], head["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.TELEMETRY
+    head["agent"], head["n"], head["run"], head["step"], head["count"] = (
+        agents,
+        n,
+        run_id,
+        first,
+        count,
+    )
+    cols = np.arange(words)
+    buf[(offset[:, None] + cols).ravel()] = head.view(np.int64)
+    body = offset[:, None] + words + np.arange(b * w)
+    buf[body.ravel()] = (
+        np.ascontiguousarray(records.transpose(1, 0, 2), dtype="<f8").view(np.int64).ravel()
+    )
+    tail = offset[:, None] + words + b * w + np.arange(tails.shape[1])
+    buf[tail.ravel()] = np.ascontiguousarray(tails, dtype="<f8").view(np.int64).ravel()
+    if len(links):
+        receiver = np.repeat(np.arange(k), degree)
+        within = np.arange(len(links)) - np.repeat(np.cumsum(degree) - degree, degree)
+        start = offset[receiver] + words + b * w + tails.shape[1] + links.shape[1] * within
+        place = start[:, None] + np.arange(links.shape[1])
+        buf[place.ravel()] = np.ascontiguousarray(links, dtype="<f8").view(np.int64).ravel()
+    data = buf.tobytes()
+    return [data[8 * o : 8 * (o + z)] for o, z in zip(offset.tolist(), size.tolist(), strict=True)]
 
 
 def _tokens(session: zenoh.Session, run: str, timeout: float) -> set[int]:

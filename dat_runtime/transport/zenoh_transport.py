@@ -631,7 +631,11 @@ class ZenohTransport:
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._live_queue.append(sample)
-        self._inbox.put(None)  # wakes collect
+        self._wake_collect()
+
+    def _wake_collect(self) -> None:
+        """Wake a sleeping :meth:`collect` (a liveliness change or an answer is queued)."""
+        self._inbox.put(None)
 
     def _drain(self) -> None:
         """Take every queued prediction, in arrival order."""
@@ -652,7 +656,7 @@ class ZenohTransport:
     def _ask(self, j: int, asked: float) -> None:
         """Ask j for its newest predictions; they arrive through ``_answers``, then, once the
         query is complete and if j replied, ``(j, None, asked)``."""
-        answers, inbox = self._answers, self._inbox
+        answers, wake = self._answers, self._wake_collect
         replied = False
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -660,12 +664,12 @@ class ZenohTransport:
             if reply.ok is not None:
                 replied = True
                 answers.append((j, reply.ok.payload.to_bytes(), asked))
-                inbox.put(None)  # wakes collect
+                wake()
 
         def on_done() -> None:  # called after the last reply (or the timeout)
             if replied:  # no reply: no route to j's queryable yet, or j is gone
                 answers.append((j, None, asked))
-                inbox.put(None)
+                wake()
 
         with session_gone():  # the session is closing: nothing to ask any more
             self._session.get(
