@@ -2,6 +2,7 @@
 
     python bench/bench_scale.py            # the whole table (several minutes)
     python bench/bench_scale.py --quick    # fewer steps, fewer cases
+    python bench/bench_scale.py --n1000    # only the N = 1,000, K = 250 cases (add --quick)
 
 Every case is a real ``dat-runtime run`` over Zenoh on a random geometric graph of N agents
 (about 10 neighbours each, n = 10 stages, the paper's drop rate), its agents cut into slices of
@@ -54,6 +55,7 @@ from dat_runtime.transport.ids import slices  # noqa: E402
 _AGENT = re.compile(
     r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread\)"
 )
+_POOL_CPU = re.compile(r"agents [\d,-]+: (\d+) µs CPU per step over all threads of the process")
 STAGES = 10
 WIRE_HEADER = 40
 
@@ -160,6 +162,7 @@ class RunResult:
     processes: int
     steps_per_s: float  # the slowest process's
     cpu_us_per_step: list[float]  # per process, main thread
+    all_cpu_us_per_step: list[float]  # per pooled process, every thread (after the warm-up)
     samples: Samples
     summary: dict
     elapsed_s: float
@@ -208,6 +211,7 @@ def run_case(
         processes,
         min(float(r[2]) for r in rows),
         [float(r[3]) for r in rows],
+        [float(x) for x in _POOL_CPU.findall(stderr)],
         samples,
         summary,
         elapsed,
@@ -369,10 +373,16 @@ def _row(r: RunResult) -> str:
     steps = r.summary["steps"]
     # every thread of every agent process (Zenoh's too), the last seen before each exited
     total = 1e6 * sum(r.samples.agents_cpu_s.values()) / (steps * r.n_agents)
+    steady = (
+        f", all threads after warm-up {statistics.mean(r.all_cpu_us_per_step):7.0f} µs/step/process"
+        if r.all_cpu_us_per_step
+        else ""
+    )
     return (
         f"N={r.n_agents:<5d} K={r.k:<4d} P={r.processes:<3d} {r.agent_steps_per_s:9.0f} "
         f"agent·steps/s ({r.steps_per_s:6.1f} steps/s)  main-thread CPU {cpu:7.0f} µs/step/"
-        f"process ({per_agent:5.1f} µs/agent·step), all threads {total:5.1f} µs/agent·step  "
+        f"process ({per_agent:5.1f} µs/agent·step){steady}, all threads with start-up {total:5.1f} "
+        f"µs/agent·step  "
         f"RSS all {r.samples.total_rss_mb:7.0f} MB  [{_load()}]"
     )
 
@@ -380,6 +390,11 @@ def _row(r: RunResult) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps and cases")
+    ap.add_argument(
+        "--n1000",
+        action="store_true",
+        help="only N = 1,000, K = 250: lockstep, its bare exchange, the monitor, realtime",
+    )
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
@@ -388,20 +403,27 @@ def main() -> None:
     q = args.quick
     steps_big = 300 if q else 1000
     cases = [(4, 1), (4, 4), (32, 1), (32, 8), (32, 32), (100, 25), (100, 100), (1000, 250)]
-    if not q:
+    if not q and not args.n1000:
         cases.insert(-1, (1000, 500))
+    if args.n1000:
+        cases = [(1000, 250)]
     print(f"start: {_load()}", flush=True)
     results: dict[tuple[int, int], RunResult] = {}
     for n_agents, k in cases:
         steps = steps_big if n_agents == 1000 else (300 if q else 1000)
         results[n_agents, k] = r = run_case(n_agents, k, steps)
         print(_row(r), flush=True)
-    big, ref = results[1000, 250], results[32, 1]
+    big, ref = results[1000, 250], results.get((32, 1))
     bare, bare_cpu = bare_pooled(1000, 250, 300 if q else 600)
+    against = (
+        f" = {big.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent processes "
+        f"({ref.agent_steps_per_s:.0f})"
+        if ref is not None
+        else ""
+    )
     print(
-        f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s = "
-        f"{big.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent processes "
-        f"({ref.agent_steps_per_s:.0f}); bare pooled exchange {bare:.1f} steps/s = "
+        f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s{against}; "
+        f"bare pooled exchange {bare:.1f} steps/s = "
         f"{bare * 1000:.0f} agent·steps/s (CPU {statistics.mean(bare_cpu):.0f} µs/step/process); "
         f"run/bare = {big.steps_per_s / bare:.2f}  [{_load()}]",
         flush=True,
@@ -420,7 +442,7 @@ def main() -> None:
         f"{s.get('complete')}, missing telemetry {s.get('network', {}).get('missing_telemetry')}",
         flush=True,
     )
-    for n_agents, k in [(1000, 250), (100, 25), (32, 1)]:
+    for n_agents, k in [(1000, 250)] if args.n1000 else [(1000, 250), (100, 25), (32, 1)]:
         w = wire_bytes_per_agent_step(n_agents, k)
         print(
             f"wire N={n_agents} K={k}: mean degree {w['degree']:.1f}, a prediction goes to "
@@ -430,6 +452,7 @@ def main() -> None:
         )
     rt_steps = 150 if q else 300
     rt = run_case(1000, 250, rt_steps, clock="realtime", period_ms=100.0)
+    print(_row(rt), flush=True)
     per = rt.summary["network"]["per_agent"]
     lost, late, received = sum(per["lost"]), sum(per["late"]), sum(per["received"])
     print(

@@ -20,6 +20,7 @@ import zenoh
 from dat_runtime.core import drops, theory
 from dat_runtime.core.params import Params
 from dat_runtime.errors import ConfigError
+from dat_runtime.runtime.pool import TELEMETRY_RATE, telemetry_batch
 from dat_runtime.runtime.pool_core import PoolCore
 from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
@@ -83,6 +84,20 @@ def test_a_pools_telemetry_payloads_are_each_agents_own_encoding() -> None:
             [records[:, r].ravel(), tails[r], links[bounds[r] : bounds[r + 1]].ravel()]
         )
         assert got[r] == codec.encode(codec.Kind.TELEMETRY, run_id, i, first, n, values)
+
+
+def test_a_realtime_pool_lengthens_its_telemetry_batch_to_stay_under_its_message_rate() -> None:
+    """K agents send K messages per batch: in realtime a pool's batch is the fewest steps that
+    keep it under TELEMETRY_RATE messages per second, and never shorter than configured."""
+    assert telemetry_batch(2, 250, "realtime", 100.0) == 10  # 250 / (250 / s · 0.1 s)
+    assert telemetry_batch(2, 251, "realtime", 100.0) == 11
+    assert telemetry_batch(2, 25, "realtime", 100.0) == 2
+    assert telemetry_batch(50, 250, "realtime", 100.0) == 50
+    assert telemetry_batch(50, 1000, "lockstep", 100.0) == 50
+    for agents, period in [(250, 100.0), (1000, 20.0), (7, 5.0)]:
+        every = telemetry_batch(1, agents, "realtime", period)
+        assert agents / (every * period / 1000.0) <= TELEMETRY_RATE
+        assert every == 1 or agents / ((every - 1) * period / 1000.0) > TELEMETRY_RATE
 
 
 def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_invalid() -> None:

@@ -18,6 +18,7 @@ agent's (:mod:`dat_runtime.runtime.telemetry`).
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -43,7 +44,22 @@ from dat_runtime.transport.ids import span
 from dat_runtime.transport.pooled import PooledTransport
 from dat_runtime.transport.shim import GilbertElliott
 
-__all__ = ["pool_main", "run_pool"]
+__all__ = ["TELEMETRY_RATE", "pool_main", "run_pool", "telemetry_batch"]
+
+TELEMETRY_RATE = 250.0
+"""The most telemetry messages a realtime pooled process sends per second (one per agent per
+batch: :func:`telemetry_batch`)."""
+
+
+def telemetry_batch(every: int, agents: int, clock: str, period_ms: float) -> int:
+    """Steps per telemetry batch of a pool of ``agents``: ``runtime.telemetry_every`` (``every``),
+    lengthened in realtime to the fewest steps that keep the pool under :data:`TELEMETRY_RATE`
+    messages per second, since each of its agents sends one message per batch (a telemetry
+    message costs about as much CPU, in the pool's and the monitor's Zenoh threads, whatever
+    its length)."""
+    if clock != "realtime":
+        return every
+    return max(every, math.ceil(1000.0 * agents / (period_ms * TELEMETRY_RATE)))
 
 
 def pool_main(plan: AgentPlan) -> AgentResult:
@@ -70,6 +86,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
     )
     hb.waiting(rt.ready_timeout_s, "the Zenoh session")
     who = f"agents {span(ids)}"
+    every = telemetry_batch(rt.telemetry_every, len(ids), rt.clock, rt.period_ms)
     session = open_session(plan.net, rt.lease_ms, rt.ready_timeout_s, who)
     try:
         transport = PooledTransport(
@@ -80,7 +97,11 @@ def pool_main(plan: AgentPlan) -> AgentResult:
             neighbours={i: [j for j, _ in params.neighbours(i)] for i in ids},
             n=params.stages,
             timeout=rt.timeout_s,
-            telemetry_cache=rt.telemetry_cache,
+            telemetry_cache=(  # the steps the configured cache covers, in this pool's batches
+                rt.telemetry_cache
+                if every == rt.telemetry_every
+                else -(-rt.telemetry_cache * rt.telemetry_every // every) + 1
+            ),
             hold_when_cut_off=session_mode(plan.net) == "client",
             rejoin=plan.rejoin,
             final_step=rt.steps - 1,
@@ -107,7 +128,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
             transport,
             clock,
             rt.steps,
-            telemetry_every=rt.telemetry_every,
+            telemetry_every=every,
             start=start,
             heartbeat=hb,
         )

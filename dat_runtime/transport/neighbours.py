@@ -337,22 +337,28 @@ class Neighbours:
                 asks.append(self._ask(j, now))
         if self._hold and cut_off and any(not self._token_near(s, now) for s in self.nb.values()):
             self._cut_off_at = now  # the reconnect grace of a vanished neighbour counts from here
-        before = self._waiting
-        self._waiting = tuple(
-            j
-            for j in before
-            if step not in self.nb[j].pending and self.waits_for(j, now, cut_off=cut_off)
-        )
-        gave_up = tuple(
-            j for j in before if j not in self._waiting and step not in self.nb[j].pending
-        )
+        waiting, gave_up, nb, until = [], [], self.nb, self._start + self.timeout
+        for j in self._waiting:
+            s = nb[j]
+            if step in s.pending:
+                continue
+            # a live neighbour in step is waited for until the timeout (waits_for, first case)
+            if (
+                (now < until)
+                if (s.in_step and s.alive)
+                else self.waits_for(j, now, cut_off=cut_off)
+            ):
+                waiting.append(j)
+            else:
+                gave_up.append(j)
+        self._waiting = tuple(waiting)
         done = not self._waiting or (self._deadline is not None and now >= self._deadline)
         if not done:
             for j in self._waiting:  # in-step neighbours are not asked: the ordinary path
                 s = self.nb[j]
                 if not s.in_step and now - max(self._start, s.asked) >= self._ask_every:
                     asks.append(self._ask(j, now))
-        return Decision(self._waiting, gave_up, tuple(asks), done)
+        return Decision(self._waiting, tuple(gave_up), tuple(asks), done)
 
     def end(self) -> Inbox:
         """The collect ends: each neighbour's step-m message, counted received or lost."""

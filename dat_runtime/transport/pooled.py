@@ -136,7 +136,8 @@ class PooledTransport(ZenohTransport):
         self._inbox_cap = capacity * max(1, len(remote))
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
-        self._latest_of: dict[int, deque[bytes]] = {i: deque(maxlen=ANSWER_DEPTH) for i in ids}
+        # the last steps' prediction buffers of all hosted agents (publish_all), for the queryables
+        self._latest: deque[bytes] = deque(maxlen=ANSWER_DEPTH)
         self._acked_of = {i: (0, 0) for i in ids}
         # which hosted agents have a remote neighbour: their publishers must match before the start
         self._needs_match = [i for i in ids if set(neighbours[i]) - set(ids)]
@@ -187,9 +188,11 @@ class PooledTransport(ZenohTransport):
                         ),
                         publisher_detection=True,
                     )
+                for r, i in enumerate(ids):
                     self._queryables[i] = session.declare_queryable(
-                        keys.latest(run, i), self._answer_for(i)
+                        keys.latest(run, i), self._answer_for(r, i)
                     )
+                self._pub_list = [self._pubs[i] for i in ids]
                 taken = self._hosted_elsewhere()
                 if taken:
                     raise ConfigError(
@@ -219,11 +222,17 @@ class PooledTransport(ZenohTransport):
         prediction publisher of every hosted agent with a remote neighbour has matching
         subscribers.  Raises TransportError on timeout, naming what is missing."""
         end = time.monotonic() + timeout
+        unmatched = self._needs_match
         while True:
             self._poll_liveliness()
             alive = self._rules.alive()
             missing = [j for j in self._neighbours if j not in alive]
-            unmatched = [i for i in self._needs_match if not self._pubs[i].matching_status.matching]
+            # those unmatched at the last look, then all of them again before deciding
+            unmatched = [i for i in unmatched if not self._pubs[i].matching_status.matching]
+            if not unmatched:
+                unmatched = [
+                    i for i in self._needs_match if not self._pubs[i].matching_status.matching
+                ]
             if any_neighbour:
                 enough = not self._neighbours or len(missing) < len(self._neighbours)
             else:
@@ -247,10 +256,9 @@ class PooledTransport(ZenohTransport):
         wire["h"]["step"] = step
         wire["v"] = predicted
         data, size = wire.tobytes(), self._size
-        for r, i in enumerate(self.agents):
-            payload = data[r * size : (r + 1) * size]
-            self._latest_of[i].append(payload)
-            self._pubs[i].put(payload)
+        self._latest.append(data)  # the queryables cut their agent's payloads out of it
+        for r, pub in enumerate(self._pub_list):
+            pub.put(data[r * size : (r + 1) * size])
 
     def publish(self, step: int, predicted: NDArray[np.float64]) -> None:
         """Not for a pool: its agents publish together (:meth:`publish_all`)."""
@@ -460,13 +468,16 @@ class PooledTransport(ZenohTransport):
     def _wake_collect(self) -> None:
         self._wake.set()
 
-    def _answer_for(self, agent: int) -> Any:
-        latest, key = self._latest_of[agent], keys.latest(self._run, agent)
+    def _answer_for(self, row: int, agent: int) -> Any:
+        """The ``latest`` queryable's callback of hosted agent ``agent`` (row ``row``): its last
+        prediction payloads, oldest first."""
+        latest, key = self._latest, keys.latest(self._run, agent)
+        begin, end = row * self._size, (row + 1) * self._size
 
         def answer(query: zenoh.Query) -> None:  # a Zenoh thread
             with session_gone():
-                for payload in list(latest):
-                    query.reply(key, payload)
+                for data in list(latest):
+                    query.reply(key, data[begin:end])
 
         return answer
 
