@@ -227,6 +227,12 @@ class Neighbours:
         """A payload on j's prediction key."""
         self._take(j, payload, now, answer=False)
 
+    def message_decoded(self, j: int, step: int, values: NDArray[np.float64], now: float) -> None:
+        """A payload on j's prediction key that the transport has already decoded and validated
+        (as :func:`codec.decode_prediction` does, with a window of 2^62 around :attr:`step`):
+        the same event as :meth:`message`, without decoding it again."""
+        self._accept(self.nb[j], step, values, now, answer=False)
+
     def answer(self, j: int, payload: bytes, now: float) -> None:
         """One payload of j's answer to a query (kept: :meth:`start_at` takes it again)."""
         self.nb[j].last_answers.append(payload)
@@ -239,40 +245,45 @@ class Neighbours:
 
     def _take(self, j: int, payload: bytes, now: float, *, answer: bool) -> None:
         s = self.nb[j]
-        c = s.counters
         try:
             msg = codec.decode_prediction(
                 payload, run=self._run_id, sender=j, step=self.step, window=2**62, n=self._n
             )
         except CodecError:
-            c.invalid += 1
+            s.counters.invalid += 1
             return
+        self._accept(s, msg.step, msg.values, now, answer=answer)
+
+    def _accept(
+        self, s: Neighbour, step: int, values: NDArray[np.float64], now: float, *, answer: bool
+    ) -> None:
+        """A valid prediction of j for ``step``, on its key or (``answer``) from its answer."""
         if not answer:  # progress: an answer says where j is, not that j moves on
             s.heard = now
-        elif s.in_step and msg.step >= self.step + 2:
+        elif s.in_step and step >= self.step + 2:
             # neighbours in step are at most one step apart (each needs the other's message to
             # move on): j, by its own account, has given up on us, so it is out of step
             s.leave_step()
-        if s.newest is None or msg.step > s.newest:
-            s.newest = msg.step
-        if self._final_step is not None and msg.step >= self._final_step:
+        if s.newest is None or step > s.newest:
+            s.newest = step
+        if self._final_step is not None and step >= self._final_step:
             s.finished = True
-        if abs(msg.step - self.step) > self._window:
+        if abs(step - self.step) > self._window:
             # too far from this step to keep: from an in-step neighbour it cannot be one of its
             # messages (invalid); from one out of step it still tells where j is
             if s.in_step and not answer:
-                c.invalid += 1
-            elif msg.step < self.step and not answer:
-                c.late += 1
-        elif msg.step < self.step or msg.step in s.pending:
+                s.counters.invalid += 1
+            elif step < self.step and not answer:
+                s.counters.late += 1
+        elif step < self.step or step in s.pending:
             # an answer we asked for is no duplicate the network made, nor is the copy on the key
             # of a message we already took from an answer
-            if not answer and not self._was_answered(s, msg.step):
-                c.late += 1
+            if not answer and not self._was_answered(s, step):
+                s.counters.late += 1
         else:
-            s.pending[msg.step] = msg.values
+            s.pending[step] = values
             if answer:
-                s.recovered.add(msg.step)
+                s.recovered.add(step)
 
     @staticmethod
     def _was_answered(s: Neighbour, step: int) -> bool:
@@ -326,22 +337,28 @@ class Neighbours:
                 asks.append(self._ask(j, now))
         if self._hold and cut_off and any(not self._token_near(s, now) for s in self.nb.values()):
             self._cut_off_at = now  # the reconnect grace of a vanished neighbour counts from here
-        before = self._waiting
-        self._waiting = tuple(
-            j
-            for j in before
-            if step not in self.nb[j].pending and self.waits_for(j, now, cut_off=cut_off)
-        )
-        gave_up = tuple(
-            j for j in before if j not in self._waiting and step not in self.nb[j].pending
-        )
+        waiting, gave_up, nb, until = [], [], self.nb, self._start + self.timeout
+        for j in self._waiting:
+            s = nb[j]
+            if step in s.pending:
+                continue
+            # a live neighbour in step is waited for until the timeout (waits_for, first case)
+            if (
+                (now < until)
+                if (s.in_step and s.alive)
+                else self.waits_for(j, now, cut_off=cut_off)
+            ):
+                waiting.append(j)
+            else:
+                gave_up.append(j)
+        self._waiting = tuple(waiting)
         done = not self._waiting or (self._deadline is not None and now >= self._deadline)
         if not done:
             for j in self._waiting:  # in-step neighbours are not asked: the ordinary path
                 s = self.nb[j]
                 if not s.in_step and now - max(self._start, s.asked) >= self._ask_every:
                     asks.append(self._ask(j, now))
-        return Decision(self._waiting, gave_up, tuple(asks), done)
+        return Decision(self._waiting, tuple(gave_up), tuple(asks), done)
 
     def end(self) -> Inbox:
         """The collect ends: each neighbour's step-m message, counted received or lost."""
@@ -362,9 +379,11 @@ class Neighbours:
                 elif s.newest is None or s.newest <= step:  # j is not known to be further
                     s.in_step = True
             inbox[j] = values
-            for m in [m for m in s.pending if m < step]:
-                del s.pending[m]
-            s.recovered.intersection_update(s.pending)
+            if s.pending:  # most often empty here: nothing to forget
+                for m in [m for m in s.pending if m < step]:
+                    del s.pending[m]
+            if s.recovered:
+                s.recovered.intersection_update(s.pending)
         self.step = step + 1
         self._waiting = ()
         return inbox
