@@ -8,6 +8,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -117,6 +118,19 @@ def test_a_bad_realtime_clock_is_a_config_error(
 ) -> None:
     with pytest.raises(ConfigError, match=f"^{field}: "):
         Realtime(period_s, 0.0, fraction)
+
+
+def test_a_realtime_step_begun_past_its_collect_deadline_is_an_overrun() -> None:
+    """A step that starts more than ``collect_fraction`` of a period late counts once; the first
+    step of the loop never does.  Every third step here takes three periods, so at least the step
+    after each of them starts two periods late."""
+    clock = Realtime(0.01, time.time() - 1.0, 0.8)  # the epoch long past: step 0 starts late
+    slow = 0
+    for m in clock.steps(12):
+        if m % 3 == 0:
+            time.sleep(0.03)
+            slow += 1
+    assert slow <= clock.overruns <= 11
 
 
 @pytest.mark.parametrize("interval_s", [0.0, -1.0, math.inf, math.nan])

@@ -61,8 +61,8 @@ class Realtime(Clock):
 
     def steps(self, count: int, start: int = 0) -> Iterator[int]:
         for m in range(start, count):
-            start = self._mono_epoch + m * self.period
-            wait = start - time.monotonic()
+            begin = self._mono_epoch + m * self.period
+            wait = begin - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             elif m > start and -wait > self.period * self.fraction:
