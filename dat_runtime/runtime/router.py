@@ -1,5 +1,10 @@
 """``dat-runtime router``: a Zenoh router in this process, for runs across machines (the agents and
-the monitor are its clients), until SIGTERM or SIGINT."""
+the monitor are its clients), until SIGTERM or SIGINT.
+
+The router's session has the run's lease (``runtime.lease_ms``, as every agent and the monitor):
+the lease a session announces is how long its peers wait in silence before they take it for gone,
+so a client cut off from its router (a link down, the router's host gone) learns it, and starts
+reconnecting, after this lease, not after Zenoh's default of 10 s."""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from pathlib import Path
 
 import zenoh
 
+from dat_runtime.config import RuntimeConfig
 from dat_runtime.errors import TransportError
 from dat_runtime.runtime import protocol
 from dat_runtime.runtime.health import open_heartbeat
@@ -22,6 +28,9 @@ __all__ = ["DEFAULT_LISTEN", "router_main"]
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where a router listens when neither the command line nor its config file says."""
 
+DEFAULT_LEASE_MS: int = RuntimeConfig.model_fields["lease_ms"].default
+"""The router's lease when none is given: ``runtime.lease_ms``'s default, the agents' lease."""
+
 
 def router_main(
     net: Network,
@@ -29,22 +38,21 @@ def router_main(
     announce: bool = False,
     heartbeat: Path | None = None,
     heartbeat_s: float = 1.0,
+    lease_ms: int = DEFAULT_LEASE_MS,
 ) -> None:
     """Route until SIGTERM or SIGINT (``on_signals`` must be installed).
 
     Empty ``net.listen``: the config file's listen endpoints, or :data:`DEFAULT_LISTEN`.
     ``announce``: print ``READY`` once listening (:mod:`.protocol`).  ``heartbeat``: write the
-    heartbeat file there every ``heartbeat_s`` seconds.
+    heartbeat file there every ``heartbeat_s`` seconds.  ``lease_ms``: the session's lease (module
+    docstring).
     """
     hb = open_heartbeat(heartbeat, heartbeat_s, role="router")
     hb.waiting(10.0, "the Zenoh session")
-    config = make_config(
-        mode="router", listen=net.listen, connect=net.connect, config_file=net.config_file
-    )
+    common = {"mode": "router", "connect": net.connect, "config_file": net.config_file}
+    config = make_config(listen=net.listen, lease_ms=lease_ms, **common)
     if not endpoints(config, "listen/endpoints"):
-        config = make_config(
-            mode="router", listen=[DEFAULT_LISTEN], connect=net.connect, config_file=net.config_file
-        )
+        config = make_config(listen=[DEFAULT_LISTEN], lease_ms=lease_ms, **common)
     listening = ", ".join(endpoints(config, "listen/endpoints"))
     with zenoh_errors(TransportError, f"the router cannot listen on {listening}"):
         session = zenoh.open(config)
