@@ -4,10 +4,19 @@ the monitor are its clients), until SIGTERM or SIGINT.
 The router's session has the run's lease (``runtime.lease_ms``, as every agent and the monitor):
 the lease a session announces is how long its peers wait in silence before they take it for gone,
 so a client cut off from its router (a link down, the router's host gone) learns it, and starts
-reconnecting, after this lease, not after Zenoh's default of 10 s."""
+reconnecting, after this lease, not after Zenoh's default of 10 s.
+
+Its Zenoh runtime has more threads than Zenoh's default (:data:`RUNTIME_THREADS`, set through
+``ZENOH_RUNTIME`` unless the environment sets it).  A router forwards a message on the thread
+that received it, and a message with ``CongestionControl.BLOCK`` bound for a session whose link is
+dead (a site cut off) waits there for room in that session's queue, until the session's lease
+expires.  With Zenoh's default of two receiving threads, two such waits stop the router's
+reception on every link, the links that do not cross the cut included, and delay the expiry of
+the dead sessions themselves (it runs on those threads too)."""
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -28,6 +37,10 @@ __all__ = ["DEFAULT_LISTEN", "router_main"]
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where a router listens when neither the command line nor its config file says."""
 
+RUNTIME_THREADS = "(tx: (worker_threads: 4), rx: (worker_threads: 4), net: (worker_threads: 2))"
+"""The router's ``ZENOH_RUNTIME``: worker threads of Zenoh's transmit, receive and network
+runtimes (Zenoh's defaults: 1, 2 and 1); read by Zenoh when the first session opens."""
+
 DEFAULT_LEASE_MS: int = RuntimeConfig.model_fields["lease_ms"].default
 """The router's lease when none is given: ``runtime.lease_ms``'s default, the agents' lease."""
 
@@ -47,6 +60,7 @@ def router_main(
     heartbeat file there every ``heartbeat_s`` seconds.  ``lease_ms``: the session's lease (module
     docstring).
     """
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_THREADS)
     hb = open_heartbeat(heartbeat, heartbeat_s, role="router")
     hb.waiting(10.0, "the Zenoh session")
     common = {"mode": "router", "connect": net.connect, "config_file": net.config_file}
