@@ -18,7 +18,9 @@ frozen past the lease (unhealthy, then healthy again).
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import os
 import shutil
 import signal
@@ -32,9 +34,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from dat_runtime import config
 from dat_runtime.sim import simulate
+from dat_runtime.transport.zenoh_transport import make_config
 from tests.conftest import paper, wait_for
 from tests.containers import (  # noqa: F401  (fixtures)
     ROOT,
@@ -506,3 +510,62 @@ def test_bad_input_in_a_container_is_one_line_and_status_2(
     assert len([line for line in lines if line.startswith("error:")]) == 1, lines
     assert lines[-1].startswith(expect), lines
     assert "Traceback" not in res.stderr
+
+
+def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_links(
+    project: Project, tmp_path: Path
+) -> None:
+    """The two sites under the realtime clock: ``docker network disconnect`` of the router from
+    site B for a few seconds mid-run, then ``docker network connect`` again (with its service
+    name, as compose had attached it).  Site B's clients (agents 2, 3, the monitor) lose the
+    router; the run finishes with every step of telemetry (the monitor recovers what the cut
+    held back from the agents' caches).
+
+    How many messages: a link with an end on site B (1 ↔ 2, 2 ↔ 3) carries nothing while the
+    cut lasts, so it loses at least the cut's steps; and no more than until its clients are
+    back: the cut, plus the router's lease (a site-B client learns of the silent cut only then,
+    and the router its dead sessions), plus one connection attempt that was under way when the
+    cut healed (Zenoh's ``transport/unicast/open_timeout``) and the longest retry back-off.
+    Site A's links (0 ↔ 1) do not cross the cut; a message of a sender whose messages also go
+    to site B (agent 1's predictions, both agents' telemetry) waits at the router for the dead
+    session's queue until that session's lease expires, so they lose at most a lease's steps.
+    Either bound is give or take the steps in flight at either end (3)."""
+    p, steps, period_ms, cut_s = project, 300, 100, 4.0
+    p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
+    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms, lead_s=60.0))
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    site_b, router = f"{p.name}_site-b", p.container("router")
+    wait_for(lambda: _running_step(p, "agent-0") >= 80, 300, "agent 0 past step 80", 0.5)
+    run(p.docker, "network", "disconnect", site_b, router, env=p.env)
+    cut = time.monotonic()  # from here until the connect below, site B cannot reach the router
+    try:
+        time.sleep(cut_s)
+    finally:
+        healed = time.monotonic()
+        run(p.docker, "network", "connect", "--alias", "router", site_b, router, env=p.env)
+    _all_exit_0(p, [*AGENTS, "monitor"], 600)
+    for s in AGENTS:  # each started before the common start: every step of the run was its own
+        said = p.compose("logs", s, check=False)
+        assert "joining it under way" not in said.stdout + said.stderr, s
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    net = summary["network"]
+    lost = {(e["receiver"], e["sender"]): e["lost"] for e in net["per_link"]}
+    period = period_ms / 1000
+    lease_s = config.load(None, []).runtime.lease_ms / 1000
+    open_s = json.loads(zenoh.Config().get_json("transport/unicast/open_timeout")) / 1000
+    retry_max_s = inspect.signature(make_config).parameters["retry_period_ms"].default[1] / 1000
+    low = math.floor((healed - cut) / period) - 3
+    high = math.ceil((healed - cut + lease_s + open_s + retry_max_s) / period) + 3
+    site_a = math.ceil(lease_s / period) + 3
+    print(f"\ncut for {healed - cut:.1f} s: site B links {low}..{high}, site A <= {site_a}; {lost}")
+    assert net["missing_telemetry"] == 0 and summary["complete"] is True
+    assert lost[(0, 1)] <= site_a and lost[(1, 0)] <= site_a, lost
+    for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
+        assert low <= lost[link] <= high, (link, lost)
+    assert net["per_agent"]["invalid"] == [0, 0, 0, 0]
+    for i, degree in enumerate((1, 2, 2, 1)):  # every step each neighbour's message is counted
+        assert net["per_agent"]["received"][i] + net["per_agent"]["lost"][i] == degree * steps
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
