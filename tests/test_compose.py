@@ -12,8 +12,11 @@ image's HEALTHCHECK, run by ``podman healthcheck run``: the periodic timers need
 absent here, and read back with ``docker inspect``).  ``down -v`` leaves nothing behind.
 
 Faults inside the deployment: an agent container crashed under the realtime clock and restarted
-by the engine's policy (it rejoins; the monitor's ``faults`` section records it), and an agent
-frozen past the lease (unhealthy, then healthy again).
+by the engine's policy (it rejoins; the monitor's ``faults`` section records it), an agent
+frozen past the lease (unhealthy, then healthy again), the router restarted under lockstep (the
+clients come back, the trace is the simulator's) and, with deploy/compose.sites.yaml, the router
+cut from site B under the realtime clock (the outage's messages lost, within bounds derived from
+the lease and Zenoh's connection settings).
 """
 
 from __future__ import annotations
