@@ -99,10 +99,12 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _rss_mb(pid: int) -> float:
+def _rss_mb(pid: int, key: str = "VmRSS") -> float:
+    """A process's resident memory in MB: all of it (VmRSS), or its anonymous part (RssAnon),
+    which leaves out file pages such as the monitor's file-backed trace."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(f"{key}:"):
                 return int(line.split()[1]) / 1024
     except OSError:
         pass
@@ -130,9 +132,26 @@ class Samples:
 
     total_rss_mb: float = 0.0  # the largest sum over all processes
     monitor_rss: list[tuple[float, float]] = field(default_factory=list)  # (t, MB)
+    monitor_anon: list[float] = field(default_factory=list)  # RssAnon MB, at the same times
     monitor_cpu_s: float = float("nan")  # the last seen
     monitor_cpu_running_s: float = float("nan")  # the last seen while agent processes ran
+    # (t, CPU s) of the monitor while agent processes ran: its start-up is in the first samples
+    monitor_cpu_running: list[tuple[float, float]] = field(default_factory=list)
     agents_cpu_s: dict[int, float] = field(default_factory=dict)
+
+    def monitor_steady_cpu_s_per_s(self) -> float:
+        """The monitor's CPU seconds per second over the middle half of the time the agent
+        processes ran (its start-up and its last batches left out): its ingest rate."""
+        pts = self.monitor_cpu_running
+        if len(pts) < 4:
+            return float("nan")
+        t_first, t_last = pts[0][0], pts[-1][0]
+        lo = t_first + (t_last - t_first) / 4
+        hi = t_first + 3 * (t_last - t_first) / 4
+        mid = [(t, c) for t, c in pts if lo <= t <= hi]
+        if len(mid) < 2 or mid[-1][0] <= mid[0][0]:
+            return float("nan")
+        return (mid[-1][1] - mid[0][1]) / (mid[-1][0] - mid[0][0])
 
 
 def sample(root: int, done: threading.Event, into: Samples, every: float = 0.5) -> None:
@@ -147,9 +166,11 @@ def sample(root: int, done: threading.Event, into: Samples, every: float = 0.5) 
         for p, argv in argvs.items():
             if "monitor" in argv and "dat_runtime" in argv:
                 into.monitor_rss.append((time.monotonic() - t0, _rss_mb(p)))
+                into.monitor_anon.append(_rss_mb(p, "RssAnon"))
                 into.monitor_cpu_s = _cpu_s(p)
                 if agents:
                     into.monitor_cpu_running_s = into.monitor_cpu_s
+                    into.monitor_cpu_running.append((time.monotonic() - t0, into.monitor_cpu_s))
 
 
 # -- one run -------------------------------------------------------------------------------------
@@ -431,14 +452,20 @@ def main() -> None:
     mon = big.samples
     rss = [m for _, m in mon.monitor_rss]
     quarters = [rss[min(len(rss) - 1, int(f * len(rss)))] for f in (0.25, 0.5, 0.75)] + rss[-1:]
+    anon = mon.monitor_anon
+    anon_q = [anon[min(len(anon) - 1, int(f * len(anon)))] for f in (0.25, 0.5, 0.75)] + anon[-1:]
     s = big.summary
     ingest = mon.monitor_cpu_running_s
+    steady = 1e3 * mon.monitor_steady_cpu_s_per_s() / big.steps_per_s  # ms per step
     print(
         f"monitor at N=1000 ({steps_big} steps): CPU while the agents ran "
         f"{1e3 * ingest / steps_big:.1f} ms/step ({1e6 * ingest / (steps_big * 1000):.1f} µs per "
-        f"agent·step), CPU in all {mon.monitor_cpu_s:.0f} s (writing the results: "
+        f"agent·step, its start-up included); steady ingest over the middle half of the run "
+        f"{steady:.1f} ms/step ({steady:.1f} µs per agent·step); "
+        f"CPU in all {mon.monitor_cpu_s:.0f} s (writing the results: "
         f"{mon.monitor_cpu_s - ingest:.0f} s); RSS at "
-        f"¼ ½ ¾ end of the run {' '.join(f'{x:.0f}' for x in quarters)} MB; results complete: "
+        f"¼ ½ ¾ end of the run {' '.join(f'{x:.0f}' for x in quarters)} MB (anonymous "
+        f"{' '.join(f'{x:.0f}' for x in anon_q)} MB); results complete: "
         f"{s.get('complete')}, missing telemetry {s.get('network', {}).get('missing_telemetry')}",
         flush=True,
     )
