@@ -136,8 +136,9 @@ def _segment(first: int, outcomes: list[tuple[bool, bool]]) -> Segment:
     ids=["unsent-tail-overlaps", "sent-batch-overlaps", "meets", "gap"],
 )
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("file_backed", [False, True], ids=["in-memory", "file-backed"])
 def test_overlapping_processes_count_each_step_once(
-    killed_after: int, rejoin: int, sent_every: int, seed: int
+    killed_after: int, rejoin: int, sent_every: int, seed: int, file_backed: bool, tmp_path: Path
 ) -> None:
     """Agent 0's first process completes steps 0 … killed_after − 1 and sent its full batches; the
     restarted one rejoins at ``rejoin`` and hands the rest over (hand_over_batches); both report
@@ -157,7 +158,8 @@ def test_overlapping_processes_count_each_step_once(
     payloads += hand_over_batches([a], rejoin, lambda m: m >= sent_by_a, 50, 3)  # the hand-over
     payloads += hand_over_batches([b], None, lambda m: True, 10, 3)  # what the second one sends
     rng.shuffle(payloads)
-    asm = TraceAssembler(paper("algorithm.stages=3"), steps)
+    store = tmp_path / "store" if file_backed else None
+    asm = TraceAssembler(paper("algorithm.stages=3"), steps, store=store)
     for first, values in payloads:
         asm.add(0, first, values)
     # the cumulative counters (5 summed, 3 of the one link) of a's last step before the rejoin,
@@ -171,6 +173,33 @@ def test_overlapping_processes_count_each_step_once(
     assert set(np.flatnonzero(asm.have[:, 0]).tolist()) == done
     before = min(rejoin, killed_after)
     np.testing.assert_array_equal(asm.stages[:before, 0, 0], np.arange(before, dtype=float))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_three_processes_in_any_order_count_each_step_once(seed: int, tmp_path: Path) -> None:
+    """Agent 0 restarted twice (processes from steps 0, 40 and 70, each killed after the next
+    had started): whichever process's batches come first, even the middle one's last, each is
+    counted up to the next one's start."""
+    rng = random.Random(seed)
+    steps = 100
+
+    def outcomes(k: int) -> list[tuple[bool, bool]]:
+        return [(rng.random() < 0.7, rng.random() < 0.5) for _ in range(k)]
+
+    a, b, c = _segment(0, outcomes(45)), _segment(40, outcomes(33)), _segment(70, outcomes(30))
+    payloads = hand_over_batches([a], None, lambda m: m < 40, 10, 3)
+    payloads += hand_over_batches([a], 40, lambda m: m >= 40, 50, 3)
+    payloads += hand_over_batches([b], None, lambda m: m < 70, 10, 3)
+    payloads += hand_over_batches([b], 70, lambda m: m >= 70, 50, 3)
+    payloads += hand_over_batches([c], None, lambda m: True, 10, 3)
+    rng.shuffle(payloads)
+    asm = TraceAssembler(paper("algorithm.stages=3"), steps, store=tmp_path / "store")
+    for first, values in payloads:
+        asm.add(0, first, values)
+    tails = [seg.steps[m][-8:].astype(np.int64) for seg, m in ((a, 39), (b, 69), (c, 99))]
+    np.testing.assert_array_equal(asm.counters[0], sum(t[:5] for t in tails))
+    np.testing.assert_array_equal(asm.link_counters[(0, 1)], sum(t[5:] for t in tails))
+    assert [s for s, _ in asm._totals[0].runs()] == [0, 40, 70]
 
 
 def test_hand_over_batches_split_at_each_successors_start() -> None:

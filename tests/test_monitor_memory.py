@@ -98,8 +98,8 @@ def _growth(asm: TraceAssembler, batches, quarter: int) -> tuple[int, int]:
 
 def test_file_backed_trace_adds_no_anonymous_memory_per_step(tmp_path: Path) -> None:
     """Over 3/4 of a long run the in-memory trace allocates about its 8·(n + 2) + 1 bytes per
-    (step, agent); the file-backed one allocates only the per-batch counters (a few bytes per
-    record at 50 steps a batch), not the trace."""
+    (step, agent); the file-backed one allocates nothing that grows with the steps: the trace and
+    every batch's counters go to its files (a few hundred bytes of numpy temporaries at most)."""
     params = paper("network.drop_prob=0.0")
     steps, every = 8000, 50
     sim = simulate(params, trials=1, steps=steps, seed=4, all_stages=True)
@@ -112,5 +112,5 @@ def test_file_backed_trace_adds_no_anonymous_memory_per_step(tmp_path: Path) -> 
     disk = TraceAssembler(params, steps, store=tmp_path / "store")
     _, disk_growth = _growth(disk, batches, quarter)
     assert mem_growth >= 0.9 * records * per_record
-    assert disk_growth < records * per_record / 4
+    assert disk_growth < 4096, f"{disk_growth} bytes over {records} records"
     np.testing.assert_array_equal(disk.stages, mem.stages)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +34,74 @@ class Live:
     delta: float  # (α/β)^n ‖r̃(k)‖
 
 
+ENDS_NAME = "ends.bin"  # the store's log of batch ends (_EndsLog)
 _RECEIVED, _LOST = telemetry.COUNTERS.index("received"), telemetry.COUNTERS.index("lost")
+
+
+_END = struct.Struct("<IqqI")  # agent, process start, batch end, count of int64 values after it
+
+
+class _EndsLog:
+    """Every batch end the assembler was given, as appended records (agent, process start, end,
+    then its counters and link counters): in a file when the trace is file-backed, in memory
+    otherwise.  It is read back only when an agent's process gets a new successor (a restart),
+    so the counters kept in memory do not grow with the run."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self._mem = bytearray()
+        self._file = None if path is None else open(path, "w+b")
+
+    def append(self, agent: int, start: int, end: int, values: NDArray[np.int64]) -> None:
+        rec = _END.pack(agent, start, end, len(values)) + values.astype("<i8").tobytes()
+        if self._file is None:
+            self._mem += rec
+        else:
+            self._file.write(rec)
+
+    def ends(self, agent: int, start: int) -> Iterator[tuple[int, NDArray[np.int64]]]:
+        """(end, values) of every batch of ``agent``'s process that started at ``start``."""
+        if self._file is None:
+            data: bytes | bytearray = self._mem
+        else:
+            self._file.flush()
+            self._file.seek(0)
+            data = self._file.read()
+            self._file.seek(0, 2)
+        at = 0
+        while at < len(data):
+            a, st, e, count = _END.unpack_from(data, at)
+            at += _END.size
+            if a == agent and st == start:
+                yield e, np.frombuffer(data, dtype="<i8", count=count, offset=at).astype(np.int64)
+            at += 8 * count
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+class _Process:
+    """One process of an agent: its newest batch end and the end chosen for its count, with
+    their counters (the elementwise maximum of copies of a batch)."""
+
+    __slots__ = ("chosen", "chosen_end", "newest", "newest_end", "target")
+
+    def __init__(self, target: int | None, end: int, values: NDArray[np.int64]) -> None:
+        self.target = target  # the next process's start (None: no later process)
+        self.newest_end, self.newest = end, values
+        self.chosen_end, self.chosen = end, values
+
+    def better(self, end: int) -> bool:
+        """Whether ``end`` is nearer the end this process is counted up to than the chosen one."""
+        return _rank(end, self.target) < _rank(self.chosen_end, self.target)
+
+
+def _rank(end: int, target: int | None) -> tuple[int, int]:
+    """The order ends are chosen in: the newest when no later process, else the nearest to its
+    start (the lower one on a tie)."""
+    return (-end, 0) if target is None else (abs(end - target), end)
 
 
 class _Totals:
@@ -41,52 +110,70 @@ class _Totals:
     Within one process the counters are cumulative and received + lost grows by exactly one per
     neighbour and step (every step collects once from every neighbour), so a batch of k steps
     from step s whose counters say received + lost = d·c was sent by a process that started at
-    step s + k − c.  Batches are grouped by that start, and each group keeps its counters at the
-    end of each of its batches (the elementwise maximum of copies).
+    step s + k − c.  Batches are grouped by that start; copies of a batch are merged by their
+    elementwise maximum.
 
     A restarted agent's process may report steps its predecessor had reported too (it rejoins at
     a step the old one had done).  A step counts for the newest process that had started by it:
     each process's counters are taken at the next process's start, from its batch that ends
     there (a restarted agent with a journal hands one over: :mod:`.agent_journal`), or, without
-    one, from its batch ending nearest to it; a process that no later one overlaps counts up to
-    its newest batch.  Exact in any arrival order, and a copy of a batch changes nothing.
+    one, from its batch ending nearest to it (the lower on a tie); a process that no later one
+    overlaps counts up to its newest batch.  Exact in any arrival order, and a copy of a batch
+    changes nothing.
+
+    Only each process's chosen and newest batch ends are held in memory; every batch end also
+    goes to the assembler's :class:`_EndsLog`, read back for a process whose next process is
+    newly seen, so the memory does not grow with the run.
     """
 
-    def __init__(self, degree: int) -> None:
+    def __init__(self, degree: int, agent: int, log: _EndsLog) -> None:
         self.degree = degree
-        n_links = len(telemetry.LINK_COUNTERS)
-        # start -> batch end -> (counters, links) at that end
-        self.processes: dict[int, dict[int, tuple[NDArray[np.int64], NDArray[np.int64]]]] = {}
-        self._zero = (
-            np.zeros(len(telemetry.COUNTERS), dtype=np.int64),
-            np.zeros((degree, n_links), dtype=np.int64),
-        )
+        self._agent, self._log = agent, log
+        self._n_counts = len(telemetry.COUNTERS)
+        self.processes: dict[int, _Process] = {}  # by start
+        self._zero = np.zeros(self._n_counts + len(telemetry.LINK_COUNTERS) * degree, np.int64)
 
     def take(self, step: int, k: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
         start = step + k - (counts[_RECEIVED] + counts[_LOST]) // self.degree if self.degree else 0
-        ends = self.processes.setdefault(int(start), {})
-        old_counts, old_links = ends.get(step + k, self._zero)
-        ends[step + k] = (np.maximum(old_counts, counts), np.maximum(old_links, links))
+        start, end = int(start), step + k
+        values = np.concatenate([counts, np.asarray(links, dtype=np.int64).ravel()])
+        self._log.append(self._agent, start, end, values)
+        proc = self.processes.get(start)
+        if proc is None:
+            later = [s for s in self.processes if s > start]
+            earlier = [s for s in self.processes if s < start]
+            self.processes[start] = _Process(min(later) if later else None, end, values)
+            if earlier:  # its predecessor is now counted up to this start
+                self._rechoose(max(earlier), start)
+            return
+        if end == proc.newest_end:
+            proc.newest = np.maximum(proc.newest, values)
+        elif end > proc.newest_end:
+            proc.newest_end, proc.newest = end, values
+        if end == proc.chosen_end:
+            proc.chosen = np.maximum(proc.chosen, values)
+        elif proc.better(end):
+            proc.chosen_end, proc.chosen = end, values
 
-    def _counted(self) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
-        """Per process, its counters up to the next process's start (class docstring)."""
-        starts = sorted(self.processes)
-        out = []
-        nexts = [*starts[1:], None] if starts else []
-        for start, nxt in zip(starts, nexts, strict=True):
-            ends = self.processes[start]
-            if nxt is None or max(ends) <= nxt:
-                end = max(ends)
-            else:  # the exact end, or the nearest (below on a tie)
-                end = min(ends, key=lambda e: (abs(e - nxt), e))
-            out.append(ends[end])
-        return out
+    def _rechoose(self, start: int, target: int) -> None:
+        """The process that started at ``start`` is counted up to ``target`` now: choose again
+        among all its batch ends."""
+        proc = self.processes[start]
+        proc.target = target
+        best: dict[int, NDArray[np.int64]] = {}
+        for e, v in self._log.ends(self._agent, start):
+            best[e] = np.maximum(best[e], v) if e in best else v
+        proc.chosen_end = min(best, key=lambda e: _rank(e, target))
+        proc.chosen = best[proc.chosen_end]
+
+    def _total(self) -> NDArray[np.int64]:
+        return sum((p.chosen for p in self.processes.values()), self._zero)
 
     def counts(self) -> NDArray[np.int64]:
-        return sum((c for c, _ in self._counted()), self._zero[0])
+        return self._total()[: self._n_counts]
 
     def links(self) -> NDArray[np.int64]:
-        return sum((lk for _, lk in self._counted()), self._zero[1])
+        return self._total()[self._n_counts :].reshape(self.degree, len(telemetry.LINK_COUNTERS))
 
     def runs(self) -> list[tuple[int, int]]:
         """The agent's processes seen, in order: (first step, steps reported by its newest batch).
@@ -94,8 +181,8 @@ class _Totals:
         if not self.degree:
             return [(0, 0)] if self.processes else []
         return [
-            (start, int(ends[max(ends)][0][[_RECEIVED, _LOST]].sum()) // self.degree)
-            for start, ends in sorted(self.processes.items())
+            (start, int(p.newest[[_RECEIVED, _LOST]].sum()) // self.degree)
+            for start, p in sorted(self.processes.items())
         ]
 
 
@@ -119,7 +206,10 @@ class TraceAssembler:
         self._alloc(min(steps, 1024))
         # each agent's counters summed over its processes (see _Totals)
         self._degrees = [len(params.neighbours(i)) for i in range(params.n_agents)]
-        self._totals = [_Totals(d) for d in self._degrees]
+        if store is not None:
+            store.mkdir(parents=True, exist_ok=True)
+        self._ends = _EndsLog(None if store is None else store / ENDS_NAME)
+        self._totals = [_Totals(d, i, self._ends) for i, d in enumerate(self._degrees)]
         self.rejected = 0  # payloads that did not fit (wrong count, step or agent out of range)
         self.duplicates = 0
         self._complete_upto = -1
@@ -166,6 +256,8 @@ class TraceAssembler:
             return
         for name in self._files:
             (self._store / f"{name}.npy").unlink(missing_ok=True)
+        self._ends.close()
+        (self._store / ENDS_NAME).unlink(missing_ok=True)
         with contextlib.suppress(OSError):
             self._store.rmdir()
 
