@@ -50,6 +50,7 @@ if str(ROOT) not in sys.path:
 
 from dat_runtime import config  # noqa: E402
 from dat_runtime.core.params import Params  # noqa: E402
+from dat_runtime.transport import codec  # noqa: E402
 from dat_runtime.transport.ids import slices  # noqa: E402
 
 _AGENT = re.compile(
@@ -57,7 +58,7 @@ _AGENT = re.compile(
 )
 _POOL_CPU = re.compile(r"agents [\d,-]+: (\d+) µs CPU per step over all threads of the process")
 STAGES = 10
-WIRE_HEADER = 40
+WIRE_HEADER = codec.HEADER_SIZE
 
 
 def geometric(n_agents: int) -> list[str]:

@@ -24,7 +24,7 @@ from dat_runtime.runtime.pool import TELEMETRY_RATE, telemetry_batch
 from dat_runtime.runtime.pool_core import PoolCore
 from dat_runtime.sim import simulate
 from dat_runtime.testing import free_tcp_ports, loopback
-from dat_runtime.transport import codec, keys, pooled
+from dat_runtime.transport import codec, keys
 from dat_runtime.transport.ids import parse_ids, pool_ids, process_slices, slices, span
 from dat_runtime.transport.neighbours import Neighbours
 from dat_runtime.transport.pooled import PooledTransport, telemetry_payloads
@@ -114,7 +114,7 @@ def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_inv
     pool = PooledTransport.__new__(PooledTransport)  # its decoding only, no session
     pool._rules = rules
     pool._size = codec.payload_size(n)
-    pool._wire = np.zeros(1, dtype=[("h", pooled._HEADER), ("v", "<f8", (n,))])
+    pool._wire = np.zeros(1, dtype=[("h", codec.HEADER_DTYPE), ("v", "<f8", (n,))])
     pool._zero = np.frombuffer(good, dtype=pool._wire.dtype).copy()
     pool._raw = deque([(1, good), (2, wrong_sender), (2, not_finite), (2, short), (3, ahead)])
     taken = pool._take_messages(5)

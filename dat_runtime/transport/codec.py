@@ -39,6 +39,7 @@ __all__ = [
     "MAGIC",
     "VERSION",
     "HEADER_SIZE",
+    "HEADER_DTYPE",
     "MAX_COUNT",
     "Kind",
     "Message",
@@ -55,6 +56,23 @@ VERSION = 1
 MAX_COUNT = 1 << 24  # refuse to build or accept more than 16 Mi values (128 MiB) in one payload
 _HEADER = struct.Struct("<4sBBHIIQQII")
 HEADER_SIZE = _HEADER.size  # 40
+HEADER_DTYPE = np.dtype(
+    [
+        ("magic", "S4"),
+        ("version", "u1"),
+        ("kind", "u1"),
+        ("flags", "<u2"),
+        ("agent", "<u4"),
+        ("n", "<u4"),
+        ("run", "<u8"),
+        ("step", "<u8"),
+        ("count", "<u4"),
+        ("reserved", "<u4"),
+    ]
+)
+"""The header's fields as a numpy dtype (the layout of ``_HEADER``): to read or build the headers
+of many payloads at once."""
+assert HEADER_DTYPE.itemsize == HEADER_SIZE
 _U64 = 2**64
 _F8 = np.dtype("<f8")
 

@@ -48,21 +48,6 @@ __all__ = ["ACK_POLL", "PooledTransport", "telemetry_payloads"]
 
 ACK_POLL = 0.05  # seconds between two looks at the monitor's receipts while a pool waits for them
 
-_HEADER = np.dtype(
-    [
-        ("magic", "S4"),
-        ("version", "u1"),
-        ("kind", "u1"),
-        ("flags", "<u2"),
-        ("agent", "<u4"),
-        ("n", "<u4"),
-        ("run", "<u8"),
-        ("step", "<u8"),
-        ("count", "<u4"),
-        ("reserved", "<u4"),
-    ]
-)
-assert _HEADER.itemsize == codec.HEADER_SIZE
 _COUNTS = operator.attrgetter(*LinkCounters.__slots__)
 
 
@@ -143,7 +128,7 @@ class PooledTransport(ZenohTransport):
         self._needs_match = [i for i in ids if set(neighbours[i]) - set(ids)]
         # the K prediction payloads of a step, made in one buffer: the header of each, then its n
         # values (the layout of codec.encode_prediction)
-        self._wire = np.zeros(len(ids), dtype=[("h", _HEADER), ("v", "<f8", (n,))])
+        self._wire = np.zeros(len(ids), dtype=[("h", codec.HEADER_DTYPE), ("v", "<f8", (n,))])
         h = self._wire["h"]
         h["magic"], h["version"], h["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.PREDICTION
         h["agent"], h["n"], h["run"], h["count"] = ids, n, self._run_id, n
@@ -517,7 +502,7 @@ def telemetry_payloads(
     size = words + count
     offset = np.concatenate([[0], np.cumsum(size)[:-1]])
     buf = np.empty(int(size.sum()), dtype=np.int64)  # bit patterns: NaN payloads stay as they are
-    head = np.zeros(k, dtype=_HEADER)
+    head = np.zeros(k, dtype=codec.HEADER_DTYPE)
     head["magic"], head["version"], head["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.TELEMETRY
     head["agent"], head["n"], head["run"], head["step"], head["count"] = (
         agents,
