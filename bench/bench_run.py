@@ -37,7 +37,8 @@ if str(ROOT) not in sys.path:
 from bench.bench_exchange import bare_exchange  # noqa: E402
 
 _AGENT = re.compile(
-    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread\), "
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread, "
+    r"\S+ over all threads\), "
     r"RSS ([\d.]+) MB, USS ([\d.]+) MB"
 )
 

@@ -54,9 +54,9 @@ from dat_runtime.transport import codec  # noqa: E402
 from dat_runtime.transport.ids import slices  # noqa: E402
 
 _AGENT = re.compile(
-    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread\)"
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \((\d+) µs CPU per step in the main thread, "
+    r"(\d+) over all threads\)"
 )
-_POOL_CPU = re.compile(r"agents [\d,-]+: (\d+) µs CPU per step over all threads of the process")
 STAGES = 10
 WIRE_HEADER = codec.HEADER_SIZE
 
@@ -184,7 +184,7 @@ class RunResult:
     processes: int
     steps_per_s: float  # the slowest process's
     cpu_us_per_step: list[float]  # per process, main thread
-    all_cpu_us_per_step: list[float]  # per pooled process, every thread (after the warm-up)
+    all_cpu_us_per_step: list[float]  # per process, every thread (after the warm-up)
     samples: Samples
     summary: dict
     elapsed_s: float
@@ -233,7 +233,7 @@ def run_case(
         processes,
         min(float(r[2]) for r in rows),
         [float(r[3]) for r in rows],
-        [float(x) for x in _POOL_CPU.findall(stderr)],
+        [float(r[4]) for r in rows],
         samples,
         summary,
         elapsed,
@@ -268,7 +268,15 @@ def _worker(spec: dict) -> None:
 
         return cb
 
-    subs = [session.declare_subscriber(f"bench/agent/{j}/predicted", on(j)) for j in remote]
+    # on the receiving thread, as the runtime's prediction subscribers (transport.zenoh_transport
+    # .direct)
+    subs = [
+        session.declare_subscriber(
+            f"bench/agent/{j}/predicted",
+            zenoh.handlers.Callback(on(j), indirect=False),
+        )
+        for j in remote
+    ]
     block = zenoh.CongestionControl.BLOCK
     pubs = [
         session.declare_publisher(f"bench/agent/{i}/predicted", congestion_control=block)

@@ -13,7 +13,8 @@ from .helpers import cli
 pytestmark = pytest.mark.slow
 
 _AGENT = re.compile(
-    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \(\S+ µs CPU per step in the main thread\), "
+    r"agent (\d+): (\d+) steps at ([\d.]+) steps/s \(\S+ µs CPU per step in the main thread, "
+    r"\S+ over all threads\), "
     r"RSS ([\d.]+) MB, USS [\d.]+ MB "
     r"\(RSS after warm-up ([\d.]+) MB\); received (\d+), injected drops (\d+), lost (\d+), "
     r"late (\d+), invalid (\d+)"

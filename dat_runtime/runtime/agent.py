@@ -46,6 +46,8 @@ class AgentResult:
     rss_warm_mb: float  # resident memory at the end of the warm-up (Linux; NaN elsewhere)
     start: int = 0  # the first step run (> 0 for a restarted agent that rejoined)
     cpu_us_per_step: float = float("nan")  # the main thread's CPU time per step, after warm-up
+    # every thread of the process (Zenoh's receiving and sending threads too), after warm-up
+    all_cpu_us_per_step: float = float("nan")
 
 
 def run_agent(
@@ -76,7 +78,7 @@ def run_agent(
     warmup = start + min(100, (steps - start) // 10)
     rss_warm = float("nan")
     t_warm = time.perf_counter()
-    cpu_warm = time.thread_time()
+    cpu_warm, all_warm = time.thread_time(), time.process_time()
     batch = telemetry.Recorder(len(core.x), telemetry_every)
     batch.start(start)
     delivered = dict.fromkeys(transport.neighbours, 0)  # predictions the algorithm used, per j
@@ -114,7 +116,7 @@ def run_agent(
                 break
             if m == warmup:
                 t_warm = time.perf_counter()
-                cpu_warm = time.thread_time()
+                cpu_warm, all_warm = time.thread_time(), time.process_time()
                 rss_warm = rss_mb()
             z, r = read(m)
             publish(m, predict(m, z))  # eq4-4, eq4-2, eq4-3
@@ -140,10 +142,18 @@ def run_agent(
     elapsed = time.perf_counter() - t_warm
     timed = done - warmup
     rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")
-    cpu = 1e6 * (time.thread_time() - cpu_warm) / timed if timed > 0 else float("nan")
-    return AgentResult(
-        done - start, total(transport.counters()), clock.overruns, rate, rss_warm, start, cpu
+    cpu, every = (
+        per_step(time.thread_time() - cpu_warm, timed),
+        per_step(time.process_time() - all_warm, timed),
     )
+    return AgentResult(
+        done - start, total(transport.counters()), clock.overruns, rate, rss_warm, start, cpu, every
+    )
+
+
+def per_step(seconds: float, steps: int) -> float:
+    """CPU ``seconds`` over ``steps`` steps in µs per step (NaN for no steps)."""
+    return 1e6 * seconds / steps if steps > 0 else float("nan")
 
 
 def rss_mb() -> float:

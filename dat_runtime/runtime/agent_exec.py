@@ -144,8 +144,9 @@ def _run(plan: AgentPlan) -> int:
     c = res.counters
     rss, uss = memory_mb()
     sys.stderr.write(
-        f"agent {plan.agent_id}: {res.steps_done} steps at {res.steps_per_s:.0f} steps/s "
-        f"({res.cpu_us_per_step:.0f} µs CPU per step in the main thread), "
+        f"agent {plan.agent_id}: {res.steps_done} steps at {res.steps_per_s:.1f} steps/s "
+        f"({res.cpu_us_per_step:.0f} µs CPU per step in the main thread, "
+        f"{res.all_cpu_us_per_step:.0f} over all threads), "
         f"RSS {rss:.1f} MB, USS {uss:.1f} MB (RSS after warm-up {res.rss_warm_mb:.1f} MB); "
         f"received {c.received}, injected drops {c.injected_drops}, "
         f"lost {c.lost}, late {c.late}, invalid {c.invalid}\n"

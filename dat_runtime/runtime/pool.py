@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime import protocol
-from dat_runtime.runtime.agent import AgentResult, rss_mb
+from dat_runtime.runtime.agent import AgentResult, per_step, rss_mb
 from dat_runtime.runtime.agent_process import (
     AgentPlan,
     _start,
@@ -35,7 +35,6 @@ from dat_runtime.runtime.agent_process import (
 from dat_runtime.runtime.clock import Clock, Realtime
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
 from dat_runtime.runtime.pool_core import PoolCore
-from dat_runtime.runtime.protocol import say
 from dat_runtime.runtime.session import open_session, session_mode
 from dat_runtime.runtime.telemetry import COUNTERS
 from dat_runtime.transport import keys
@@ -207,7 +206,6 @@ def run_pool(
     counters per sender (summed over its hosted receivers).  Telemetry goes out per agent in
     batches of ``telemetry_every`` steps, the last one when the loop ends for any reason."""
     k, n = len(core.ids), core.params.stages
-    ids = core.ids.tolist()
     links = _Links(core, transport)
     remote = np.zeros((len(transport.neighbours), n))
     present = np.zeros(len(transport.neighbours), dtype=bool)
@@ -257,12 +255,8 @@ def run_pool(
     elapsed = time.perf_counter() - t_warm
     timed = done - warmup
     rate = timed / elapsed if timed > 0 and elapsed > 0 else float("nan")
-    cpu = 1e6 * (time.thread_time() - cpu_warm) / timed if timed > 0 else float("nan")
-    if timed > 0:  # every thread: Zenoh's callbacks and sending too
-        say(
-            f"agents {span(ids)}: {1e6 * (time.process_time() - all_warm) / timed:.0f} µs CPU "
-            "per step over all threads of the process"
-        )
+    cpu = per_step(time.thread_time() - cpu_warm, timed)
+    every = per_step(time.process_time() - all_warm, timed)
     table = links.table()
     total = LinkCounters(*[int(table[name].sum()) for name in LinkCounters.__slots__])
     by_sender: dict[str, dict[str, int]] = {}
@@ -270,5 +264,5 @@ def run_pool(
         entry = by_sender.setdefault(str(j), dict.fromkeys(LinkCounters.__slots__, 0))
         for name in LinkCounters.__slots__:
             entry[name] += int(table[name][e])
-    result = AgentResult(done - start, total, clock.overruns, rate, rss_warm, start, cpu)
+    result = AgentResult(done - start, total, clock.overruns, rate, rss_warm, start, cpu, every)
     return result, by_sender

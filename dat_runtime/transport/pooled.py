@@ -42,7 +42,7 @@ from dat_runtime.transport.base import Inbox, LinkCounters
 from dat_runtime.transport.ids import span
 from dat_runtime.transport.neighbours import ANSWER_DEPTH, Neighbours
 from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
-from dat_runtime.transport.zenoh_transport import ZenohTransport
+from dat_runtime.transport.zenoh_transport import ZenohTransport, direct
 
 __all__ = ["ACK_POLL", "PooledTransport", "telemetry_payloads"]
 
@@ -147,7 +147,10 @@ class PooledTransport(ZenohTransport):
         try:
             with zenoh_errors(TransportError, f"pool {ids[0]}..: declaring Zenoh entities failed"):
                 self._subs = {
-                    j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                    j: session.declare_subscriber(
+                        keys.predicted(run, j),
+                        direct(self._on_prediction(j)),
+                    )
                     for j in remote
                 }
                 self._live_sub = session.liveliness().declare_subscriber(

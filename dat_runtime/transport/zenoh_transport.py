@@ -133,6 +133,21 @@ __all__ = [
 Mode = Literal["peer", "client", "router"]
 
 
+def direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """``callback`` run on the Zenoh thread that receives the sample.
+
+    A bare Python callable given to a subscriber runs, by zenoh-python's default, on a Python
+    thread of its own fed by a channel: one thread per subscriber, woken (a futex, a context
+    switch, the GIL taken) for every sample.  A prediction callback only queues the payload, so
+    it runs directly on the receiving thread: at N = 1,000 this saves about 7 % of a pooled
+    process's CPU over all its threads (docs/scaling.md).  A callback given here must not call
+    into Zenoh (a reply or a put could block the thread that delivers its own answers); the
+    back-pressure of a full inbox then holds the receiving thread itself, as BLOCK congestion
+    control intends.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
     with zenoh_errors(ConfigError, f"zenoh config {key} = {value!r}"):
         config.insert_json5(key, json.dumps(value))
@@ -295,7 +310,9 @@ class ZenohTransport:
         try:
             with zenoh_errors(TransportError, f"agent {agent}: declaring Zenoh entities failed"):
                 self._subs = {
-                    j: session.declare_subscriber(keys.predicted(run, j), self._on_prediction(j))
+                    j: session.declare_subscriber(
+                        keys.predicted(run, j), direct(self._on_prediction(j))
+                    )
                     for j in nb
                 }
                 if measurements:
