@@ -20,7 +20,7 @@ from dat_runtime.runtime import journal as jr
 from dat_runtime.runtime import monitor_wire, telemetry
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.sim import simulate
-from dat_runtime.transport import LinkCounters, codec, keys
+from dat_runtime.transport import LinkCounters, keys
 
 from .conftest import paper, stop
 from .helpers import Lines, cli, monitor_pid, no_children_left, start, trace
@@ -144,7 +144,8 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
         refill = monitor_wire.Refill(
             session, asm, run, inbox.put, after_s=0.1, every_s=0.2, tries=3
         )
-        tally, rid = monitor_wire.Tally(), codec.run_id(run)
+        tally = monitor_wire.Tally()
+        intake = monitor_wire.Intake(asm, run, time.time(), tally)
         end = time.monotonic() + 30
         # agent 0 until its hole is filled (again if the answer takes longer than every_s),
         # agent 1 its three tries
@@ -155,7 +156,7 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
                 sample = inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
-            monitor_wire.take_telemetry(asm, sample, rid, run, steps, time.time(), tally)
+            intake.take(sample)
         asked_0 = refill.asked(0)
         time.sleep(0.5)
         refill.check(time.monotonic())

@@ -44,11 +44,11 @@ from dat_runtime.runtime.journal import START as JOURNAL_START
 from dat_runtime.runtime.monitor import Live, TraceAssembler
 from dat_runtime.runtime.monitor_wire import (
     Acks,
+    Intake,
     Refill,
     Tally,
     take_agent_journals,
     take_payload,
-    take_telemetry,
 )
 from dat_runtime.runtime.protocol import say
 from dat_runtime.runtime.session import Network, open_session
@@ -183,6 +183,7 @@ class Monitor:
     def replay(self) -> None:
         """Open the journal; on ``resume`` take in its records first."""
         self.started = time.time()  # samples stamped earlier than this come from an agent's cache
+        self.intake = Intake(self.asm, self.rt.run, self.started, self.tally)
         journal = self.journal = Journal(
             self.out / JOURNAL_NAME, config_digest(self.config), resume=self.resume
         )
@@ -359,11 +360,10 @@ class Monitor:
         if samples:
             time.sleep(COALESCE_S)  # the other agents' batches of these steps are coming
         samples += [inbox.get_nowait() for _ in range(inbox.qsize())]  # the one consumer
+        take = self.intake.take
         batch = []
         for sample in samples:
-            rec = take_telemetry(
-                self.asm, sample, self.run_id, self.rt.run, self.steps, self.started, self.tally
-            )
+            rec = take(sample)
             if rec is not None:
                 batch.append(rec)
         self.journal.append(batch)

@@ -1,7 +1,7 @@
 """The monitor's side of the wire: telemetry in, and what it sends back to the agents.
 
-- :func:`take_payload`, :func:`take_telemetry`: one telemetry payload (from the journal) or sample
-  (from the network) into the :class:`~dat_runtime.runtime.monitor.TraceAssembler`;
+- :func:`take_payload`, :class:`Intake`: one telemetry payload (from the journal) or sample (from
+  the network) into the :class:`~dat_runtime.runtime.monitor.TraceAssembler`;
   :func:`take_agent_journals`: after the run, what the agents' own journals hold and it lacks;
 - :class:`Acks`: the receipts, per agent the steps the journal holds (the agents wait for them
   before they exit);
@@ -35,11 +35,11 @@ from dat_runtime.transport import codec, keys
 __all__ = [
     "ACK_EVERY_S",
     "Acks",
+    "Intake",
     "Refill",
     "Tally",
     "take_agent_journals",
     "take_payload",
-    "take_telemetry",
 ]
 
 _STEP_AT = 24  # the header's u64 step, then u32 count, u32 reserved, then the values
@@ -114,41 +114,40 @@ def take_agent_journals(
     return out
 
 
-def take_telemetry(
-    asm: TraceAssembler,
-    sample: zenoh.Sample,
-    run_id: int,
-    run: str,
-    steps: int,
-    started: float,
-    tally: Tally,
-) -> Record | None:
-    """Take one telemetry sample; returns its journal record if it brought anything new.  A
-    sample stamped before ``started`` (this monitor's start) comes from an agent's cache."""
-    key = str(sample.key_expr)
-    agent = _AGENT_OF.get((run, key))
-    if agent is None:
-        try:
-            agent = keys.agent_of(key, run)
-        except (CodecError, ConfigError):
-            asm.rejected += 1
+class Intake:
+    """Takes one run's telemetry samples into an assembler, for the monitor that subscribed to
+    them (:meth:`take`).  Each agent's telemetry key is mapped to its id once, here: a sample on
+    any other key is parsed (:func:`keys.agent_of`), and rejected if it is not an agent key of
+    the run.
+
+    ``started``: this monitor's start (``time.time()``); a sample stamped before it comes from an
+    agent's cache, and its new records are counted in ``tally.recovered``."""
+
+    def __init__(self, asm: TraceAssembler, run: str, started: float, tally: Tally) -> None:
+        self._asm, self._run, self._run_id = asm, run, codec.run_id(run)
+        self._steps, self._started, self._tally = asm.steps, started, tally
+        self._agent_of = {keys.telemetry(run, i): i for i in range(asm.params.n_agents)}
+
+    def take(self, sample: zenoh.Sample) -> Record | None:
+        """Take one telemetry sample; returns its journal record if it brought anything new."""
+        key = str(sample.key_expr)
+        agent = self._agent_of.get(key)
+        if agent is None:
+            try:
+                agent = keys.agent_of(key, self._run)
+            except (CodecError, ConfigError):
+                self._asm.rejected += 1
+                return None
+        payload = sample.payload.to_bytes()
+        fresh = take_payload(self._asm, payload, agent, self._run_id, self._steps)
+        if not fresh:
             return None
-        if agent < asm.params.n_agents and len(_AGENT_OF) < _AGENT_OF_MAX:
-            _AGENT_OF[(run, key)] = agent
-    payload = sample.payload.to_bytes()
-    fresh = take_payload(asm, payload, agent, run_id, steps)
-    if not fresh:
-        return None
-    stamp = sample.timestamp
-    flags = 0
-    if stamp is not None and stamp.get_time().timestamp() < started:
-        flags = RECOVERED
-        tally.recovered += fresh
-    return Record(agent, flags, payload)
-
-
-_AGENT_OF: dict[tuple[str, str], int] = {}  # (run, telemetry key) -> agent, for valid agents
-_AGENT_OF_MAX = 1 << 20
+        stamp = sample.timestamp
+        flags = 0
+        if stamp is not None and stamp.get_time().timestamp() < self._started:
+            flags = RECOVERED
+            self._tally.recovered += fresh
+        return Record(agent, flags, payload)
 
 
 class Acks:
