@@ -23,6 +23,8 @@ from dat_runtime.runtime.journal_file import read
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.transport import codec
 from dat_runtime.transport.base import LinkCounters
+from dat_runtime.transport.inprocess import InProcessHub
+from dat_runtime.transport.shim import FaultShim
 
 from .conftest import paper
 from .helpers import inprocess_run
@@ -82,6 +84,59 @@ def test_a_step_writer_appends_what_step_appends(tmp_path: Path) -> None:
 def test_counters_copy_every_field() -> None:
     c = LinkCounters(*range(1, 9))
     assert c.copy() == c and c.copy() is not c
+
+
+def test_a_written_step_keeps_the_counters_it_was_written_with(tmp_path: Path) -> None:
+    """The agent fills each step's record from the transport's live counters (no copy): what a
+    step wrote is on its way to the file once :meth:`StepWriter.write` returns, so the counters
+    changing afterwards (the next collect) change no record already written."""
+    live = {1: LinkCounters(), 4: LinkCounters()}
+    rec = telemetry.Recorder(3, 1)
+    size = telemetry.record_size(3) + len(telemetry.COUNTERS) + len(telemetry.LINK_COUNTERS) * 2
+    with _journal(tmp_path, rejoin=False) as j:
+        j.begin(0)
+        writer = j.writer(size)
+        for m in range(4):
+            rec.start(m)
+            rec.add(np.full(3, float(m)), 1.0, 2.0)
+            rec.last_into(writer.values, live, [m, 2 * m], (1, 4))
+            writer.write(m)
+            live[1].received += 1  # after the write: step m's record must not see these
+            live[4].lost += 2
+            live[4].injected_drops += 3
+    (seg,) = read_segments(
+        iter(read(agent_path(tmp_path, 2), agent_digest("dat", 2, 100, 1, 3))), 2
+    )
+    assert sorted(seg.steps) == [0, 1, 2, 3]
+    for m, values in seg.steps.items():
+        c1 = LinkCounters(received=m)
+        c4 = LinkCounters(lost=2 * m, injected_drops=3 * m)
+        expected = telemetry.pack(
+            [telemetry.record(np.full(3, float(m)), 1.0, 2.0)],
+            LinkCounters(received=m, lost=2 * m, injected_drops=3 * m),
+            [(m, c1.injected_drops, c1.lost), (2 * m, c4.injected_drops, c4.lost)],
+        )
+        np.testing.assert_array_equal(values, expected)
+
+
+def test_a_shims_counters_view_is_its_snapshot_and_the_same_objects_each_step() -> None:
+    """The view the journal reads holds what :meth:`counters` copies, the shim's drops included,
+    and is the inner transport's own counters throughout the run (kept nowhere else)."""
+    params = paper("algorithm.stages=3")
+    hub = InProcessHub({i: [j for j, _ in params.neighbours(i)] for i in range(params.n_agents)})
+    shims = [FaultShim(hub.transport(i), seed=4, drop_prob=0.5) for i in range(params.n_agents)]
+    first = [dict(s.counters_view()) for s in shims]
+    for m in range(30):
+        for i, s in enumerate(shims):
+            s.publish(m, np.full(3, float(i)))
+        for s in shims:
+            s.collect(m)
+    for s, before in zip(shims, first, strict=True):
+        view = s.counters_view()
+        assert all(view[j] is c for j, c in before.items())
+        assert dict(view) == s.counters() == s.inner.counters()
+        assert all(c.received + c.lost == 30 for c in view.values())
+    assert sum(c.injected_drops for s in shims for c in s.counters_view().values()) > 0
 
 
 def test_the_journal_holds_every_step_as_the_batches_carry_it(tmp_path: Path) -> None:

@@ -94,7 +94,7 @@ def run_agent(
 
     def note(m: int, got: Inbox) -> None:  # step m's journal record: the inbox is not counted yet
         used = [delivered[j] + (got.get(j) is not None) for j in order]
-        last_into(values, transport.counters(), used, order)
+        last_into(values, transport.counters_view(), used, order)  # written out at once
         write(m)
 
     def count(inbox: Inbox) -> None:

@@ -120,6 +120,13 @@ class Transport(Protocol):
         """A snapshot of the per-neighbour counters."""
         ...
 
+    def counters_view(self) -> Mapping[int, LinkCounters]:
+        """The per-neighbour counters themselves, not a copy: the same objects for the
+        transport's life, changed only by its own calls (``collect``).  Read them before the
+        next such call and keep nothing; only a :class:`~dat_runtime.transport.shim.FaultShim`
+        wrapping the transport adds to them (``injected_drops``)."""
+        ...
+
     def close(self) -> None:
         """Release every resource; idempotent."""
         ...

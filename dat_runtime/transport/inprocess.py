@@ -215,6 +215,10 @@ class InProcessTransport:
         """A snapshot of the per-neighbour counters."""
         return {j: c.copy() for j, c in self._counters.items()}
 
+    def counters_view(self) -> Mapping[int, LinkCounters]:
+        """The per-neighbour counters themselves (:meth:`Transport.counters_view`)."""
+        return self._counters
+
     def close(self) -> None:
         """Leave the hub: neighbours see this agent as gone from now on."""
         if not self._closed:

@@ -15,7 +15,9 @@ kept only if θ_ij(m) = 1 (eq3-2), with θ drawn counter-based by :mod:`dat_runt
 from (seed, trial, i, j, m) — so every process and the simulator see the same θ without talking.
 The draw is made whether or not the inner transport delivered the message; ``injected_drops``
 counts θ_ij(m) = 0 and is therefore a pure function of the seed, while ``lost`` / ``late`` /
-``invalid`` stay what the inner (real) transport counted.
+``invalid`` stay what the inner (real) transport counted.  The shim counts its drops in the inner
+transport's own counters of the link (:meth:`~dat_runtime.transport.base.Transport.counters_view`;
+no transport counts ``injected_drops`` itself), so its counters are the inner transport's.
 
 Two options go **beyond the paper** (both off by default):
 
@@ -179,7 +181,8 @@ class FaultShim:
             BurstChannel(burst, seed, trial, self._agent, nb, model) if burst is not None else None
         )
         self._held: dict[int, Inbox] = {}  # step -> inner inbox, while it waits out the latency
-        self._injected = {j: 0 for j in self._neighbours}
+        # the inner transport's counters, where the drops are counted (taken at the first one)
+        self._counted: Mapping[int, LinkCounters] | None = None
         self._identity = not self._p.any() and latency == 0 and burst is None
 
     @property
@@ -227,18 +230,22 @@ class FaultShim:
         out: Inbox = {}
         for j, k in zip(self._neighbours, keep, strict=True):
             if not k:
-                self._injected[j] += 1
+                if self._counted is None:
+                    self._counted = self._inner.counters_view()
+                self._counted[j].injected_drops += 1
                 out[j] = None
             else:
                 out[j] = None if source is None else source.get(j)
         return out
 
     def counters(self) -> dict[int, LinkCounters]:
-        """Inner counters with this shim's ``injected_drops`` filled in."""
-        out = self._inner.counters()
-        for j, c in out.items():
-            c.injected_drops += self._injected.get(j, 0)
-        return out
+        """A snapshot of the inner transport's counters, which hold this shim's
+        ``injected_drops``."""
+        return self._inner.counters()
+
+    def counters_view(self) -> Mapping[int, LinkCounters]:
+        """The inner transport's counters themselves (:meth:`Transport.counters_view`)."""
+        return self._inner.counters_view()
 
     def close(self) -> None:
         """Close the inner transport."""

@@ -588,6 +588,10 @@ class ZenohTransport:
         """A snapshot of the per-neighbour counters."""
         return self._rules.counters()
 
+    def counters_view(self) -> Mapping[int, LinkCounters]:
+        """The per-neighbour counters themselves (:meth:`Transport.counters_view`)."""
+        return {j: s.counters for j, s in self._rules.nb.items()}
+
     def drain_measurements(self, sink: Callable[[int, float], None]) -> int:
         """Pass every queued external measurement z_i(step) to ``sink(step, z)``; return how many.
 
