@@ -16,8 +16,11 @@ behind the fault shim, and stays until the monitor holds its telemetry.  A resta
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
+from typing import TypeVar
 
 from dat_runtime.core.agent import AgentCore
 from dat_runtime.core.params import Mode, Params
@@ -35,6 +38,8 @@ from dat_runtime.transport.shim import FaultShim, GilbertElliott
 from dat_runtime.transport.zenoh_transport import ZenohTransport
 
 __all__ = ["AgentPlan", "AgentSpec", "agent_main"]
+
+_T = TypeVar("_T", bound=ZenohTransport)
 
 
 @dataclass(frozen=True)
@@ -131,27 +136,17 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         step_bound_s=rt.step_bound_s,
     )
     hb.waiting(rt.ready_timeout_s, "the Zenoh session")
-    session = open_session(plan.net, rt.lease_ms, rt.ready_timeout_s, f"agent {agent_id}")
-    try:
-        transport = ZenohTransport(
-            session,
-            own_session=True,
-            run=rt.run,
+    transport = _open_transport(
+        plan,
+        f"agent {agent_id}",
+        partial(
+            ZenohTransport,
             agent=agent_id,
             neighbours=[j for j, _ in neighbours],
-            n=params.stages,
-            timeout=rt.timeout_s,
             measurements=external,
             telemetry_cache=rt.telemetry_cache,
-            hold_when_cut_off=session_mode(plan.net) == "client",
-            rejoin=plan.rejoin,
-            final_step=rt.steps - 1,
-            vanished_wait=rt.restart_wait_s,
-        )
-    except BaseException:
-        # an open session left behind can hang the exit (docs/runtime.md, "Platform facts")
-        session.close()
-        raise
+        ),
+    )
     feed = _ExternalFeed(transport) if external else None
     journal: AgentJournal | None = None
     try:
@@ -207,6 +202,33 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         report = {"agent": agent_id, "start": result.start, "steps": result.steps_done}
         protocol.announce_result(report | result.counters.as_dict() | {"links": links})
     return result
+
+
+def _open_transport(plan: AgentPlan, who: str, make: Callable[..., _T]) -> _T:
+    """The process's Zenoh session (:func:`~.session.open_session`, ``who`` names the process in
+    its errors) and its transport on it: ``make(session, **shared)``, ``shared`` being the
+    keyword arguments every agent process's transport takes from the plan (it owns the session;
+    the run, the stages, the collect's timeout, rejoin, the final step, the wait for a vanished
+    neighbour, holding while a client is cut off).  ``make`` gives the rest, e.g.
+    ``partial(ZenohTransport, agent=i, neighbours=…)``.  If it raises, the session is closed: an
+    open session left behind can hang the exit (docs/runtime.md, "Platform facts")."""
+    rt = plan.spec
+    session = open_session(plan.net, rt.lease_ms, rt.ready_timeout_s, who)
+    try:
+        return make(
+            session,
+            own_session=True,
+            run=rt.run,
+            n=plan.params.stages,
+            timeout=rt.timeout_s,
+            hold_when_cut_off=session_mode(plan.net) == "client",
+            rejoin=plan.rejoin,
+            final_step=rt.steps - 1,
+            vanished_wait=rt.restart_wait_s,
+        )
+    except BaseException:
+        session.close()
+        raise
 
 
 def _start(
