@@ -774,9 +774,17 @@ def sweep(
     allow_inadmissible: AllowOpt = False,
 ) -> None:
     """Run a grid of simulations on Dask: DIR/sweep.parquet and DIR/points/<hash>/ (resumable)."""
-    sweeps.report(config_path, grid or [], sets=sets or [], trials=trials, steps=steps, seed=seed,
-           scheduler=scheduler, trials_per_task=trials_per_task, out=out,
-           allow_inadmissible=allow_inadmissible, console=out_console)  # fmt: skip
+    finished: list[sweeps.Point] = []
+    try:
+        outcome = sweeps.run(config_path, grid or [], sets=sets or [], trials=trials, steps=steps,
+                             seed=seed, scheduler=scheduler, trials_per_task=trials_per_task,
+                             out=out, allow_inadmissible=allow_inadmissible, progress=True,
+                             on_point=finished.append)  # fmt: skip
+    except KeyboardInterrupt:
+        say(f"interrupted: {len(finished)} more points finished and kept in {out}; the same "
+            "command resumes the sweep")  # fmt: skip
+        raise
+    _print_sweep(outcome)
 
 
 @app.command()
@@ -793,6 +801,23 @@ def plot(
     sweep_dir = len(dirs) == 1 and is_sweep(dirs[0])
     for path in plot_sweep(dirs[0], out) if sweep_dir else make_plots(list(dirs), out):
         say(f"wrote {path}")
+
+
+def _print_sweep(outcome: sweeps.SweepOutcome) -> None:
+    """The sweep's table: per point its grid values, status and final figures; then the refused
+    points' reasons and the counts."""
+    table, keys = outcome.table, list(outcome.keys)
+    t = Table(title="sweep: the final figures of each point")
+    for c in [*keys, "status", "‖E[x^n − r̄ 1]‖", "± SE", "bound", "lem4"]:
+        t.add_column(c, justify="right")
+    for _, row in table.iterrows():
+        figures = [row["error_of_mean"], row["error_of_mean_se"], row["bound"], row["lemma4_error"]]
+        t.add_row(*[str(row[k]) for k in keys], str(row["status"]), *(_fmt(v, 4) for v in figures))
+    out_console.print(t)
+    for _, row in table[table["status"] == "refused"].iterrows():
+        say(f"refused {', '.join(f'{k}={row[k]}' for k in keys)}: {row['reason']}")
+    say(f"{len(table)} points ({outcome.ran} run, {outcome.resumed} resumed, {outcome.refused} "
+        f"refused); sweep written to {outcome.out / sweeps.SWEEP_FILE}")  # fmt: skip
 
 
 def _print_summary(summary: Summary) -> None:

@@ -60,6 +60,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "Point",
+    "SweepOutcome",
     "SweepPlan",
     "parse_grid",
     "plan",
@@ -480,6 +481,7 @@ class SweepOutcome:
     resumed: int
     refused: int
     out: Path
+    keys: tuple[str, ...]  # the grid's keys: the table's first columns, in its order
 
 
 def run(
@@ -527,7 +529,7 @@ def run(
     refused = sum(p.refused for p in sp.points)
     _write_table(out, _table(sp, finals))
     if not todo:
-        return SweepOutcome(_table(sp, finals), 0, resumed, refused, out)
+        return SweepOutcome(_table(sp, finals), 0, resumed, refused, out, tuple(sp.grid))
 
     own = scheduler is None or isinstance(scheduler, str)
     cluster = _Cluster(scheduler, workers, connect_timeout_s) if own else None
@@ -580,62 +582,8 @@ def run(
         if cluster is not None:
             cluster.close()
         _write_table(out, _table(sp, finals))
-    return SweepOutcome(_table(sp, finals), len(todo), resumed, refused, out)
+    return SweepOutcome(_table(sp, finals), len(todo), resumed, refused, out, tuple(sp.grid))
 
 
 def _workers_of(client: Any) -> int:
     return max(1, len(client.scheduler_info().get("workers", {})))
-
-
-def report(
-    source: str | Path | None,
-    grid: Sequence[str],
-    *,
-    out: str | Path,
-    console: Any,
-    **options: Any,
-) -> SweepOutcome:
-    """``dat-runtime sweep``: :func:`run` with a progress bar, then a table of the points."""
-    from rich.table import Table
-
-    finished: list[Point] = []
-    try:
-        outcome = run(source, grid, out=out, progress=True, on_point=finished.append, **options)
-    except KeyboardInterrupt:
-        console.print(
-            f"interrupted: {len(finished)} more points finished and kept in {out}; the same "
-            "command resumes the sweep",
-            markup=False,
-            highlight=False,
-        )
-        raise
-    table = outcome.table
-    keys = [c for c in table.columns if c not in _FIXED_COLUMNS]
-    t = Table(title="sweep: the final figures of each point")
-    for c in [*keys, "status", "‖E[x^n − r̄ 1]‖", "± SE", "bound", "lem4"]:
-        t.add_column(c, justify="right")
-    for _, row in table.iterrows():
-        cells = [str(row[k]) for k in keys]
-        figures = [row["error_of_mean"], row["error_of_mean_se"], row["bound"], row["lemma4_error"]]
-        t.add_row(*cells, str(row["status"]), *(_fmt(v) for v in figures))
-    console.print(t)
-    for _, row in table[table["status"] == "refused"].iterrows():
-        where = ", ".join(f"{k}={row[k]}" for k in keys)
-        console.print(f"refused {where}: {row['reason']}", markup=False, highlight=False)
-    console.print(
-        f"{len(table)} points ({outcome.ran} run, {outcome.resumed} resumed, {outcome.refused} "
-        f"refused); sweep written to {Path(out) / SWEEP_FILE}",
-        markup=False,
-        highlight=False,
-    )
-    return outcome
-
-
-_FIXED_COLUMNS = {
-    "point", "status", "admissible", "reason", "trials", "steps", "seed", "step",
-    *FINAL_FIELDS, "ratio", "rate", "lambda2", "theory_applies",
-}  # fmt: skip
-
-
-def _fmt(value: Any) -> str:
-    return "n/a" if value is None or value != value else f"{value:.4g}"
