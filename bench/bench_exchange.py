@@ -73,7 +73,7 @@ def _rss_mb() -> float:
 def _child(argv: list[str]) -> int:
     import numpy as np
 
-    from dat_runtime.testing import loopback
+    from dat_runtime.transport.loopback import loopback
     from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
     ap = argparse.ArgumentParser()
@@ -133,7 +133,7 @@ def bare_exchange(
     ``steps`` defaults to a count that takes a few seconds on a small machine.  The transport has
     its defaults, as in an agent process: the comparison with ``dat-runtime run`` is like for like.
     """
-    from dat_runtime.testing import free_tcp_ports
+    from dat_runtime.transport.loopback import free_tcp_ports
 
     if k < 2:
         raise ValueError("a bare exchange needs k >= 2 agents")

@@ -322,7 +322,7 @@ def _worker(spec: dict) -> None:
 def bare_pooled(n_agents: int, k: int, steps: int) -> tuple[float, list[float]]:
     """(the slowest process's steps/s, main-thread CPU µs per step of each) of the bare
     exchange over the slices and subscriptions of ``run --agents-per-process k``."""
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     params = params_of(geometric(n_agents))
     hosts = slices(n_agents, k)

@@ -16,7 +16,7 @@ import pytest
 from dat_runtime import config
 from dat_runtime.app.agent import agent_spec
 from dat_runtime.runtime import agent_exec
-from dat_runtime.runtime.agent_process import AgentPlan, _open_transport
+from dat_runtime.runtime.agent_process import AgentPlan, open_transport
 from dat_runtime.runtime.session import Network
 
 from .helpers import cli
@@ -187,9 +187,9 @@ def test_a_realtime_agent_started_after_the_common_start_joins_the_run_under_way
 
 
 def test_the_transport_is_made_on_the_plans_session_and_the_session_closed_if_it_fails() -> None:
-    """``_open_transport`` hands ``make`` an open session and the transport settings every agent
+    """``open_transport`` hands ``make`` an open session and the transport settings every agent
     process takes from its plan; if ``make`` raises, the session it was given is closed."""
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     cfg = config.load(None, ["runtime.run='opening'", "runtime.timeout_s=7.5", "run.steps=40"])
     (port,) = free_tcp_ports(1)
@@ -204,7 +204,7 @@ def test_the_transport_is_made_on_the_plans_session_and_the_session_closed_if_it
             raise RuntimeError("refused")
         return session
 
-    session = _open_transport(plan, "agent 1", make)
+    session = open_transport(plan, "agent 1", make)
     try:
         assert not session.is_closed()
         assert made[0][1] == {
@@ -220,5 +220,5 @@ def test_the_transport_is_made_on_the_plans_session_and_the_session_closed_if_it
     finally:
         session.close()
     with pytest.raises(RuntimeError, match="refused"):
-        _open_transport(plan, "agent 1", make)
+        open_transport(plan, "agent 1", make)
     assert made[1][0].is_closed()

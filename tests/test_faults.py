@@ -25,8 +25,8 @@ from dat_runtime.core import theory
 from dat_runtime.runtime.agent_journal import Segment, agent_digest, agent_path, read_segments
 from dat_runtime.runtime.journal_file import read
 from dat_runtime.sim import simulate
-from dat_runtime.testing import free_tcp_ports, loopback
 from dat_runtime.transport.inprocess import InProcessHub
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 from dat_runtime.transport.shim import FaultShim
 from dat_runtime.transport.zenoh_transport import make_config
 

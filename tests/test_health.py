@@ -14,7 +14,7 @@ import pytest
 
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.health import GRACE_S, Heartbeat, check
-from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
 from .conftest import stop, wait_for
 from .helpers import Lines, cli, environment, require, start

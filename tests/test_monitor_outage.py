@@ -19,7 +19,7 @@ import numpy as np
 
 from dat_runtime.runtime.monitor_service import GONE_QUIET_S
 from dat_runtime.sim import simulate
-from dat_runtime.testing import free_tcp_ports, loopback
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
 from .conftest import paper, stop
 from .helpers import Lines, start, trace

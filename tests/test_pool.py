@@ -23,9 +23,9 @@ from dat_runtime.errors import ConfigError
 from dat_runtime.runtime.pool import TELEMETRY_RATE, telemetry_batch
 from dat_runtime.runtime.pool_core import PoolCore
 from dat_runtime.sim import simulate
-from dat_runtime.testing import free_tcp_ports, loopback
 from dat_runtime.transport import codec, keys
 from dat_runtime.transport.ids import parse_ids, pool_ids, process_slices, slices, span
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 from dat_runtime.transport.neighbours import Neighbours
 from dat_runtime.transport.pooled import PooledTransport, telemetry_payloads
 from dat_runtime.transport.shim import GilbertElliott

@@ -110,7 +110,7 @@ def test_a_hole_the_subscriber_left_is_asked_for_again() -> None:
 
     import zenoh
 
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
     from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
     params, run, steps, k = paper(), "refill", 100, 10
@@ -224,7 +224,7 @@ def _monitor_down_until_the_agents_are_done(out: Path, steps: int, seed: int, *s
     """Agents and monitor as separate processes: the monitor is SIGKILLed early and stays down
     until every agent has done all its steps (they do not wait for it), then it is started again
     with ``--resume``.  Returns the summary the restarted monitor wrote."""
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     ports = free_tcp_ports(5)
     mon_ep, agent_ep = loopback(ports[0]), [loopback(p) for p in ports[1:]]

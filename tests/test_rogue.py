@@ -16,8 +16,8 @@ import zenoh
 
 from dat_runtime.errors import CodecError, ConfigError
 from dat_runtime.sim import simulate
-from dat_runtime.testing import free_tcp_ports, loopback
 from dat_runtime.transport import codec, keys
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper

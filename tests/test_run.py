@@ -97,8 +97,8 @@ def test_external_sensor_agents_track_the_published_average(tmp_path: Path) -> N
     import zenoh
 
     from dat_runtime.core import theory
-    from dat_runtime.testing import free_tcp_ports, loopback
     from dat_runtime.transport import codec, keys
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
     from dat_runtime.transport.zenoh_transport import make_config
 
     refs = np.array([1.0, 2.0, 3.0, 4.0])
@@ -195,7 +195,7 @@ def test_ctrl_c_stops_every_process_and_keeps_what_was_recorded(
 def test_router_starts_announces_and_stops_on_sigterm() -> None:
     import signal
 
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     (port,) = free_tcp_ports(1)
     proc = start("router", "--listen", loopback(port), "--announce")
@@ -210,7 +210,7 @@ def test_router_starts_announces_and_stops_on_sigterm() -> None:
 def test_run_across_a_router_in_client_mode(tmp_path: Path) -> None:
     """Agents and the monitor as Zenoh clients of a Python router: the trace equals the sim."""
 
-    from dat_runtime.testing import free_tcp_ports, loopback
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     (port,) = free_tcp_ports(1)
     router = start("router", "--listen", loopback(port), "--announce")

@@ -25,8 +25,8 @@ from cryptography.x509.oid import NameOID
 
 from dat_runtime import security
 from dat_runtime.sim import simulate
-from dat_runtime.testing import free_tcp_ports
 from dat_runtime.transport import codec, keys
+from dat_runtime.transport.loopback import free_tcp_ports
 from dat_runtime.transport.zenoh_transport import make_config
 
 from .conftest import paper, stop

@@ -24,8 +24,8 @@ import pytest
 import zenoh
 
 from dat_runtime.errors import ConfigError, TransportError
-from dat_runtime.testing import free_tcp_ports, loopback
 from dat_runtime.transport import FaultShim, codec, keys
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 from dat_runtime.transport.zenoh_transport import ZenohTransport, make_config
 
 ROOT = Path(__file__).resolve().parents[1]

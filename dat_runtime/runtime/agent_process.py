@@ -136,7 +136,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         step_bound_s=rt.step_bound_s,
     )
     hb.waiting(rt.ready_timeout_s, "the Zenoh session")
-    transport = _open_transport(
+    transport = open_transport(
         plan,
         f"agent {agent_id}",
         partial(
@@ -151,7 +151,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
     journal: AgentJournal | None = None
     try:
         journal = _open_journal(plan)
-        start, clock = _start(plan, transport, hb)
+        start, clock = wait_to_start(plan, transport, hb)
         if journal is not None:
             _hand_over(plan, journal, transport, start)
         shim = FaultShim(
@@ -186,7 +186,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         )
         links = {str(j): c.as_dict() for j, c in shim.counters().items()}
         if plan.expect_monitor:
-            _wait_for_the_monitor(transport, rt, result)
+            wait_for_the_monitor(transport, rt, result)
         hb.done(result.steps_done)
     finally:
         if journal is not None:
@@ -204,7 +204,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
     return result
 
 
-def _open_transport(plan: AgentPlan, who: str, make: Callable[..., _T]) -> _T:
+def open_transport(plan: AgentPlan, who: str, make: Callable[..., _T]) -> _T:
     """The process's Zenoh session (:func:`~.session.open_session`, ``who`` names the process in
     its errors) and its transport on it: ``make(session, **shared)``, ``shared`` being the
     keyword arguments every agent process's transport takes from the plan (it owns the session;
@@ -231,7 +231,7 @@ def _open_transport(plan: AgentPlan, who: str, make: Callable[..., _T]) -> _T:
         raise
 
 
-def _start(
+def wait_to_start(
     plan: AgentPlan, transport: ZenohTransport, hb: Heartbeat | NullHeartbeat
 ) -> tuple[int, Clock]:
     """Wait until the agent can start (its neighbours, the monitor, the launcher's GO); returns
@@ -329,7 +329,7 @@ def _rejoin_step(transport: ZenohTransport, rt: AgentSpec, clock: Clock) -> int:
     return start
 
 
-def _wait_for_the_monitor(transport: ZenohTransport, rt: AgentSpec, result: AgentResult) -> None:
+def wait_for_the_monitor(transport: ZenohTransport, rt: AgentSpec, result: AgentResult) -> None:
     """Stay (and keep serving the telemetry cache) until the monitor holds every step, at most
     ``runtime.monitor_outage_s``: a monitor that is down or restarting recovers them from the
     cache."""

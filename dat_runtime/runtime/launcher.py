@@ -93,8 +93,8 @@ from dat_runtime.runtime.supervision import (
     supervise_agents,
 )
 from dat_runtime.settings import is_settings_variable
-from dat_runtime.testing import free_tcp_ports, loopback
 from dat_runtime.transport.ids import process_slices, span
+from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
 __all__ = [
     "MONITOR_RESTARTS",

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,13 +30,13 @@ from dat_runtime.runtime import protocol
 from dat_runtime.runtime.agent import AgentResult, per_step, rss_mb
 from dat_runtime.runtime.agent_process import (
     AgentPlan,
-    _start,
-    _wait_for_the_monitor,
+    open_transport,
+    wait_for_the_monitor,
+    wait_to_start,
 )
 from dat_runtime.runtime.clock import Clock, Realtime
 from dat_runtime.runtime.health import Heartbeat, NullHeartbeat, open_heartbeat
 from dat_runtime.runtime.pool_core import PoolCore
-from dat_runtime.runtime.session import open_session, session_mode
 from dat_runtime.runtime.telemetry import COUNTERS
 from dat_runtime.transport import keys
 from dat_runtime.transport.base import LinkCounters
@@ -86,31 +87,22 @@ def pool_main(plan: AgentPlan) -> AgentResult:
     hb.waiting(rt.ready_timeout_s, "the Zenoh session")
     who = f"agents {span(ids)}"
     every = telemetry_batch(rt.telemetry_every, len(ids), rt.clock, rt.period_ms)
-    session = open_session(plan.net, rt.lease_ms, rt.ready_timeout_s, who)
-    try:
-        transport = PooledTransport(
-            session,
-            own_session=True,
-            run=rt.run,
+    transport = open_transport(
+        plan,
+        who,
+        partial(
+            PooledTransport,
             agents=ids,
             neighbours={i: [j for j, _ in params.neighbours(i)] for i in ids},
-            n=params.stages,
-            timeout=rt.timeout_s,
             telemetry_cache=(  # the steps the configured cache covers, in this pool's batches
                 rt.telemetry_cache
                 if every == rt.telemetry_every
                 else -(-rt.telemetry_cache * rt.telemetry_every // every) + 1
             ),
-            hold_when_cut_off=session_mode(plan.net) == "client",
-            rejoin=plan.rejoin,
-            final_step=rt.steps - 1,
-            vanished_wait=rt.restart_wait_s,
-        )
-    except BaseException:
-        session.close()
-        raise
+        ),
+    )
     try:
-        start, clock = _start(plan, transport, hb)
+        start, clock = wait_to_start(plan, transport, hb)
         core = PoolCore(
             params,
             ids,
@@ -132,7 +124,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
             heartbeat=hb,
         )
         if plan.expect_monitor:
-            _wait_for_the_monitor(transport, rt, result)
+            wait_for_the_monitor(transport, rt, result)
         hb.done(result.steps_done)
     finally:
         transport.close()
