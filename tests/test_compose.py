@@ -96,6 +96,18 @@ class Project:
                   self.container(service), env=self.env)  # fmt: skip
         return res.stdout.strip()
 
+    def keep_logs(self, where: Path) -> list[Path]:
+        """Each service's container log (with timestamps) written to ``where``, while its
+        container is still there (``down -v`` removes it); the files written."""
+        where.mkdir(parents=True, exist_ok=True)
+        kept = []
+        for service in SERVICES:
+            res = self.compose("logs", "--timestamps", "--no-color", service, check=False)
+            if res.returncode == 0 and (res.stdout or res.stderr):
+                kept.append(where / f"{service}.log")
+                kept[-1].write_text(res.stdout + res.stderr)
+        return kept
+
     def left_behind(self) -> dict[str, list[str]]:
         """Containers, networks and volumes of this project still on the engine."""
         label = f"label=com.docker.compose.project={self.name}"
@@ -129,6 +141,10 @@ def project(engine: Engine, runtime_image: str, tmp_path: Path) -> Iterator[Proj
     try:
         yield p
     finally:
+        # a test that passed has brought its project down; one that failed left its containers,
+        # whose logs say why: keep them (under the test's tmp_path) and print them
+        for log in p.keep_logs(tmp_path / "container-logs"):
+            print(f"--- {log.stem} ({log}) ---\n{log.read_text()[-20_000:]}")
         p.compose("down", "-v", "--timeout", "10", check=False)
 
 
