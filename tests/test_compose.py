@@ -13,9 +13,10 @@ absent here, and read back with ``docker inspect``).  ``down -v`` leaves nothing
 
 Faults inside the deployment: an agent container crashed under the realtime clock and restarted
 by the engine's policy (it rejoins; the monitor's ``faults`` section records it), an agent
-frozen past the lease (unhealthy, then healthy again) and, with deploy/compose.sites.yaml, the
-router cut from site B under the realtime clock (the outage's messages lost, within bounds
-derived from the lease and Zenoh's connection settings).
+frozen past the lease (unhealthy, then healthy again), the router restarted under lockstep (the
+clients come back, the trace is the simulator's) and, with deploy/compose.sites.yaml, the router
+cut from site B under the realtime clock (the outage's messages lost, within bounds derived from
+the lease and Zenoh's connection settings).  A test that fails keeps every container's log.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import pytest
 import zenoh
 
 from dat_runtime import config
+from dat_runtime.settings import MonitorSettings
 from dat_runtime.sim import simulate
 from dat_runtime.transport.zenoh_transport import make_config
 from tests.conftest import paper, wait_for
@@ -317,6 +319,53 @@ def test_a_crashed_agent_container_is_restarted_by_its_policy_and_rejoins(
     net, recorded = summary["network"]["per_agent"], np.isfinite(x).sum(axis=0)
     for i, degree in enumerate((1, 2, 2, 1)):
         assert net["received"][i] + net["lost"][i] == degree * recorded[i], (i, net)
+    p.compose("down", "-v", "--timeout", "10")
+    assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
+
+
+def test_a_router_restarted_mid_run_lockstep_clients_reconnect_and_the_trace_is_the_simulators(
+    project: Project, tmp_path: Path
+) -> None:
+    """The router container stopped while a lockstep run goes, for longer than the monitor's
+    idle timeout (as a restart on a loaded host can take), and started again: every agent and
+    the monitor lose their router, and the new container has a new address on the compose
+    network.  The clients reconnect by themselves (Zenoh resolves ``router`` again at each
+    attempt), the agents hold meanwhile (``hold_when_cut_off``, bounded by ``runtime.timeout_s``,
+    raised here above the outage), the monitor waits for them (its quiet time starts only
+    ``max(ready_timeout_s, timeout_s)`` after it lost its router), nothing is lost, and the trace
+    equals ``simulate --trials 1`` with the same seed to 1e-9."""
+    p, steps, seed, hold_s = project, 4000, 7, 180
+    p.env["DAT_RUN_SET"] = json.dumps(
+        [f"run.steps={steps}", f"run.seed={seed}", f"runtime.timeout_s={hold_s}"]
+    )
+    idle_s = MonitorSettings.model_fields["idle_timeout"].default
+    p.compose("up", "-d", "--no-build", "--pull", "never")
+    wait_for(lambda: _running_step(p, "monitor") >= 300, 300, "the monitor past step 300", 0.5)
+    before = p.inspect("router")
+    at = _running_step(p, "monitor")
+    p.compose("stop", "--timeout", "10", "router")
+    time.sleep(idle_s + 5)  # past the monitor's idle timeout: the outage must not end the run
+    p.compose("start", "router")
+    after = p.inspect("router")
+    assert after["State"]["StartedAt"] != before["State"]["StartedAt"]
+    addresses = [
+        {n: v["IPAddress"] for n, v in info["NetworkSettings"]["Networks"].items()}
+        for info in (before, after)
+    ]
+    _all_exit_0(p, [*AGENTS, "monitor"], 600)
+    out = tmp_path / "results-run"
+    p.compose("cp", "monitor:/results/run", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    print(f"\nrouter stopped at monitor step {at}: addresses {addresses[0]} -> {addresses[1]}")
+    assert at < steps - 500, "the router stopped after the run had all but ended"
+    assert summary["complete"] is True, summary["network"]
+    assert summary["network"]["per_agent"]["lost"] == [0, 0, 0, 0]  # it paused and resumed
+    got = trace(out, steps=steps)
+    sim = simulate(paper(f"run.steps={steps}"), trials=1, steps=steps, seed=seed)
+    np.testing.assert_allclose(got["x"], sim.x[:, 0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(got["r_hat"], sim.r_hat[:, 0], atol=1e-9, rtol=0)
+    said = p.compose("logs", "monitor", check=False)
+    assert "incomplete run" not in said.stdout + said.stderr
     p.compose("down", "-v", "--timeout", "10")
     assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
 

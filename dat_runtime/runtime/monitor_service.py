@@ -320,13 +320,17 @@ class Monitor:
         and it learns so only late (at its lease, or once the link is back), and they come back
         seconds later, after the session has caught up.  A client without its router (the router
         restarts, this host's link is down) waits for the agents from then on as at its start:
-        ``seen`` starts again empty, and the quiet time from the loss of the router."""
+        ``seen`` starts again empty, and the quiet time starts ``max(ready_timeout_s, timeout_s)``
+        after the loss of the router (a client waits that long for its router at its start, and
+        lockstep agents hold for theirs up to ``timeout_s``), not at once: a router restart that
+        takes longer than ``idle_timeout_s`` must not end the run while the agents wait for it."""
         if not (self.seen and not self.alive):
             self._gone_at = None
             return now - self._last_data > self.idle_timeout_s
         if self._cut_off():
             self.seen.clear()
-            self._last_data, self._gone_at = now, None
+            wait = max(self.rt.ready_timeout_s, self.rt.timeout_s)
+            self._last_data, self._gone_at = now + wait, None
             return False
         if self._gone_at is None:
             self._gone_at = now
