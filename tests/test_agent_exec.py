@@ -19,7 +19,6 @@ from dat_runtime.runtime import agent_exec
 from dat_runtime.runtime.agent_process import AgentPlan
 from dat_runtime.runtime.session import Network
 
-from .conftest import wait_for
 from .helpers import cli
 
 
@@ -185,55 +184,3 @@ def test_a_realtime_agent_started_after_the_common_start_joins_the_run_under_way
     assert (got is plan) is (expect == rejoin)  # nothing else changes
     said = capsys.readouterr().err
     assert ("joining it under way" in said) is (expect and not rejoin)
-
-
-def test_a_realtime_agent_puts_its_predictions_with_drop_and_its_telemetry_with_block(
-    tmp_path: Path,
-) -> None:
-    """realtime_qos: a realtime plan's session overrides the publishers' BLOCK with DROP on the
-    run's prediction keys only (Zenoh's qos/publication, after the config file's own rules);
-    a lockstep plan is left as it is."""
-    import dataclasses
-    import json
-
-    import zenoh
-    import zenoh.ext
-
-    from dat_runtime.transport import keys
-
-    lockstep = dataclasses.replace(_plan(), spec=agent_spec(config.load(None, [])))
-    assert agent_exec.realtime_qos(lockstep) is lockstep
-    own = {"key_exprs": ["elsewhere/**"], "config": {"priority": "data_low"}}
-    file = tmp_path / "zenoh.json5"
-    file.write_text(json.dumps({"qos": {"publication": [own]}}))
-    plan = _plan()
-    run = plan.spec.run
-    plan = dataclasses.replace(plan, net=Network(mode="peer", config_file=str(file)))
-    net = agent_exec.realtime_qos(plan).net
-    assert net.droppable == (keys.all_predicted(run),)
-    assert agent_exec.realtime_qos(dataclasses.replace(plan, net=net)).net == net  # once only
-    cfg = net.zenoh_config()
-    rules = json.loads(cfg.get_json("qos/publication"))
-    assert [r["key_exprs"] for r in rules] == [own["key_exprs"], [keys.all_predicted(run)]]
-    block = zenoh.CongestionControl.BLOCK
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(cfg) as session:
-        predicted = session.declare_publisher(keys.predicted(run, 2), congestion_control=block)
-        ack = session.declare_publisher(keys.ack(run, 2), congestion_control=block)
-        assert predicted.congestion_control == zenoh.CongestionControl.DROP
-        assert ack.congestion_control == block
-        got: list[tuple[str, zenoh.CongestionControl]] = []
-        sub = session.declare_subscriber(
-            f"{keys.ROOT}/{run}/**", lambda s: got.append((str(s.key_expr), s.congestion_control))
-        )
-        telemetry = zenoh.ext.declare_advanced_publisher(
-            session, keys.telemetry(run, 2), congestion_control=block
-        )
-        predicted.put(b"p")
-        telemetry.put(b"t")
-        wait_for(lambda: len(got) >= 2, 10, "both samples")
-        sub.undeclare()
-    assert sorted(got) == [
-        (keys.predicted(run, 2), zenoh.CongestionControl.DROP),
-        (keys.telemetry(run, 2), block),
-    ]

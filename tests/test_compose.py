@@ -550,11 +550,9 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     back: the cut, plus the router's lease (a site-B client learns of the silent cut only then,
     and the router its dead sessions), plus one connection attempt that was under way when the
     cut healed (Zenoh's ``transport/unicast/open_timeout``) and the longest retry back-off.
-    Site A's links (0 ↔ 1) do not cross the cut.  Under the realtime clock the agents' predictions
-    are DROP (runtime/session.py), so the router drops agent 1's prediction to site B instead of
-    waiting for the dead session; but their telemetry to the monitor is BLOCK, and may wait at
-    the router for the dead session's queue until that session's lease expires, holding back
-    what that router thread receives: so site A's links lose at most a lease's steps.
+    Site A's links (0 ↔ 1) do not cross the cut; a message of a sender whose messages also go
+    to site B (agent 1's predictions, both agents' telemetry) waits at the router for the dead
+    session's queue until that session's lease expires, so they lose at most a lease's steps.
     Either bound is give or take the steps in flight at either end (3)."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")

@@ -18,9 +18,6 @@ under way (:func:`joining_late`), as ``--rejoin`` asks: it is a process started 
 container engine's restart policy, a pod's kubelet or a person, none of which can pass ``--rejoin``
 to the restart only, and the steps before the clock's are over for it either way.
 
-An agent of a realtime run puts its predictions with ``CongestionControl.DROP``
-(:func:`realtime_qos`; lockstep keeps every put BLOCK, as its steps wait for every message).
-
 Exit codes are those of ``dat-runtime``: 0 done, 2 an error (one line on stderr), 143 SIGTERM or
 SIGINT.
 """
@@ -38,18 +35,9 @@ import time
 from dat_runtime.errors import DatError
 from dat_runtime.runtime.agent_process import AgentPlan, agent_main
 from dat_runtime.runtime.protocol import say
-from dat_runtime.runtime.session import realtime_droppable
 from dat_runtime.runtime.signals import Stopped, on_signals
 
-__all__ = [
-    "PLAN_ENV",
-    "exec_agent",
-    "joining_late",
-    "read_plan",
-    "realtime_qos",
-    "second_stage",
-    "write_plan",
-]
+__all__ = ["PLAN_ENV", "exec_agent", "joining_late", "read_plan", "second_stage", "write_plan"]
 
 PLAN_ENV = "_DAT_AGENT_PLAN"
 """Where the second stage finds its plan (removed from its environment as it is read)."""
@@ -137,19 +125,6 @@ def joining_late(plan: AgentPlan, now: float | None = None) -> AgentPlan:
     return dataclasses.replace(plan, rejoin=True)
 
 
-def realtime_qos(plan: AgentPlan) -> AgentPlan:
-    """``plan`` with its session's :func:`~.session.realtime_droppable` puts sent with
-    ``CongestionControl.DROP`` if it is a realtime agent's; otherwise ``plan`` itself.  Under the
-    realtime clock a prediction that misses its step's deadline is lost whatever delayed it, and
-    a router holding it for a session whose link is dead would hold back every other message its
-    thread receives (:mod:`.session`)."""
-    if plan.spec.clock != "realtime":
-        return plan
-    net = plan.net
-    droppable = tuple(dict.fromkeys([*net.droppable, *realtime_droppable(plan.spec.run)]))
-    return dataclasses.replace(plan, net=dataclasses.replace(net, droppable=droppable))
-
-
 def _run(plan: AgentPlan) -> int:
     """Run the agent; returns the exit code."""
     from dat_runtime.runtime.agent import memory_mb
@@ -157,7 +132,7 @@ def _run(plan: AgentPlan) -> int:
     try:
         on_signals(die_with_parent=plan.announce)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)
-        res = agent_main(joining_late(realtime_qos(plan)))
+        res = agent_main(joining_late(plan))
     except Stopped:
         return 143
     except DatError as err:

@@ -5,15 +5,6 @@ session (mode, endpoints, config file); :func:`open_session` opens it.  A client
 (``mode: client``) keeps trying its connect endpoints until ``runtime.ready_timeout_s`` has passed,
 so processes may be started in any order: agents and the monitor before their router.  Each
 attempt lasts :data:`ATTEMPT_MS`, and a signal is acted on between two attempts.
-
-``Network.droppable``: key expressions whose puts the session sends with
-``CongestionControl.DROP`` whatever their publisher was declared with (Zenoh's
-``qos/publication``, added to a config file's rules).  The congestion control travels with each
-message, and a router obeys it when it forwards: a BLOCK message bound for a session whose link
-is dead (a site cut off, until the lease expires) waits in the router's receiving thread for
-room in that session's queue, and holds back everything that thread receives, the links that do
-not cross the cut included; a DROP message is dropped there instead.  :func:`realtime_droppable`
-is what an agent of a realtime run marks so (its predictions: a late one is lost anyway).
 """
 
 from __future__ import annotations
@@ -25,20 +16,12 @@ from dataclasses import dataclass
 
 import zenoh
 
-from dat_runtime.errors import ConfigError, TransportError
+from dat_runtime.errors import TransportError
 from dat_runtime.runtime.protocol import say
-from dat_runtime.transport import keys
 from dat_runtime.transport.zenoh_errors import zenoh_errors
 from dat_runtime.transport.zenoh_transport import Mode, make_config
 
-__all__ = [
-    "ATTEMPT_MS",
-    "Network",
-    "endpoints",
-    "open_session",
-    "realtime_droppable",
-    "session_mode",
-]
+__all__ = ["ATTEMPT_MS", "Network", "endpoints", "open_session", "session_mode"]
 
 ATTEMPT_MS = 1000
 """A client's connection attempt lasts this long; between attempts signals are handled."""
@@ -49,20 +32,18 @@ class Network:
     """Where a process's Zenoh session listens and connects.
 
     ``mode`` None: the config file's mode, else peer; empty ``listen`` / ``connect``: the config
-    file's endpoints, else none.  ``droppable``: key expressions put with
-    ``CongestionControl.DROP`` (module docstring).
+    file's endpoints, else none.
     """
 
     mode: Mode | None = "peer"
     listen: Sequence[str] = ()
     connect: Sequence[str] = ()
     config_file: str | None = None
-    droppable: tuple[str, ...] = ()
 
     def zenoh_config(
         self, lease_ms: int | None = None, connect_timeout_ms: int = 10_000
     ) -> zenoh.Config:
-        config = make_config(
+        return make_config(
             mode=self.mode,
             listen=self.listen,
             connect=self.connect,
@@ -70,20 +51,6 @@ class Network:
             lease_ms=lease_ms,
             connect_timeout_ms=connect_timeout_ms,
         )
-        if self.droppable:
-            rules = json.loads(config.get_json("qos/publication")) or []
-            rule = {"key_exprs": list(self.droppable), "config": {"congestion_control": "drop"}}
-            with zenoh_errors(ConfigError, f"zenoh config qos/publication += {rule}"):
-                config.insert_json5("qos/publication", json.dumps([*rules, rule]))
-        return config
-
-
-def realtime_droppable(run: str) -> tuple[str, ...]:
-    """What an agent of a realtime run puts with ``CongestionControl.DROP``: its predictions.  A
-    prediction that does not reach its neighbour by the step's deadline is lost either way (and
-    counted so by the neighbour), so a router may drop it rather than hold back other links
-    behind it.  Its telemetry keeps BLOCK: the monitor must get every record."""
-    return (keys.all_predicted(run),)
 
 
 def open_session(net: Network, lease_ms: int | None, wait_s: float, who: str = "") -> zenoh.Session:
