@@ -17,7 +17,8 @@ In the same run:
 - the bare pooled exchange of the N = 1,000 case: the same processes, the same slices, the same
   subscriptions (each process subscribes to the keys of its agents' remote neighbours only), one
   prediction-sized put per hosted agent per step, no algorithm, no monitor; and the run's ratio to
-  it;
+  it, for two ways of taking the samples: FIFO channels read by the main thread (as the runtime's
+  pools read them) and a Python callback per sample (as issue 16's probe of the exchange did);
 - the realtime clock at N = 1,000 with a 100 ms period: losses (neighbour messages not in by the
   deadline, from ``summary.json``) and overruns;
 - the monitor at N = 1,000: CPU time per step, resident memory over the run (a quarter, half,
@@ -268,15 +269,35 @@ def _worker(spec: dict) -> None:
 
         return cb
 
-    # on the receiving thread, as the runtime's prediction subscribers (transport.zenoh_transport
-    # .direct)
+    # "callbacks": each sample handed to Python on Zenoh's receiving thread, as the exchange
+    # issue 16 measured; "channels": each subscriber a FIFO channel that the main thread reads,
+    # as the runtime's pools do (transport.pooled)
+    channels = spec["delivery"] == "channels"
+    handler = (
+        (lambda j: zenoh.handlers.FifoChannel(4096))
+        if channels
+        else (lambda j: zenoh.handlers.Callback(on(j), indirect=False))
+    )
     subs = [
-        session.declare_subscriber(
-            f"bench/agent/{j}/predicted",
-            zenoh.handlers.Callback(on(j), indirect=False),
-        )
-        for j in remote
+        (j, session.declare_subscriber(f"bench/agent/{j}/predicted", handler(j))) for j in remote
     ]
+
+    def heard_all(m: int, timeout: float) -> bool:
+        if not channels:
+            with cond:
+                return cond.wait_for(lambda: len(heard.get(m, ())) >= len(remote), timeout=timeout)
+        end, poll = time.monotonic() + timeout, 0.0002
+        while True:
+            for j, sub in subs:
+                while (sample := sub.try_recv()) is not None:
+                    step = struct.unpack_from("<Q", sample.payload.to_bytes(), 24)[0]
+                    heard.setdefault(step, set()).add(j)
+            if len(heard.get(m, ())) >= len(remote):
+                return True
+            if time.monotonic() > end:
+                return False
+            time.sleep(poll)
+
     block = zenoh.CongestionControl.BLOCK
     pubs = [
         session.declare_publisher(f"bench/agent/{i}/predicted", congestion_control=block)
@@ -297,8 +318,8 @@ def _worker(spec: dict) -> None:
         put(m)
         waited = 0.0
         while True:
+            ok = heard_all(m, 0.5)
             with cond:
-                ok = cond.wait_for(lambda m=m: len(heard.get(m, ())) >= len(remote), timeout=0.5)
                 heard.pop(m - 3, None)
             if ok:
                 break
@@ -314,14 +335,18 @@ def _worker(spec: dict) -> None:
     print(json.dumps({"steps_per_s": (steps - warm) / dt, "cpu_us": 1e6 * cpu / (steps - warm)}))
     sys.stdout.flush()
     time.sleep(1.0)  # the others may still need this process's last puts
-    for e in [*subs, *pubs]:
+    for e in [*(sub for _, sub in subs), *pubs]:
         e.undeclare()
     session.close()
 
 
-def bare_pooled(n_agents: int, k: int, steps: int) -> tuple[float, list[float]]:
+def bare_pooled(
+    n_agents: int, k: int, steps: int, delivery: str = "channels"
+) -> tuple[float, list[float]]:
     """(the slowest process's steps/s, main-thread CPU µs per step of each) of the bare
-    exchange over the slices and subscriptions of ``run --agents-per-process k``."""
+    exchange over the slices and subscriptions of ``run --agents-per-process k``; ``delivery``:
+    "channels" (FIFO channels read by the main thread, as the runtime) or "callbacks" (a Python
+    callback per sample on Zenoh's receiving thread)."""
     from dat_runtime.transport.loopback import free_tcp_ports, loopback
 
     params = params_of(geometric(n_agents))
@@ -339,6 +364,7 @@ def bare_pooled(n_agents: int, k: int, steps: int) -> tuple[float, list[float]]:
                 "steps": steps,
                 "listen": loopback(ports[p]),
                 "connect": [loopback(ports[q]) for q in lower],
+                "delivery": delivery,
             }
             procs.append(
                 subprocess.Popen(
@@ -444,20 +470,21 @@ def main() -> None:
         results[n_agents, k] = r = run_case(n_agents, k, steps)
         print(_row(r), flush=True)
     big, ref = results[1000, 250], results.get((32, 1))
-    bare, bare_cpu = bare_pooled(1000, 250, 300 if q else 600)
     against = (
         f" = {big.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent processes "
         f"({ref.agent_steps_per_s:.0f})"
         if ref is not None
         else ""
     )
-    print(
-        f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s{against}; "
-        f"bare pooled exchange {bare:.1f} steps/s = "
-        f"{bare * 1000:.0f} agent·steps/s (CPU {statistics.mean(bare_cpu):.0f} µs/step/process); "
-        f"run/bare = {big.steps_per_s / bare:.2f}  [{_load()}]",
-        flush=True,
-    )
+    print(f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s{against}", flush=True)
+    for delivery in ("channels", "callbacks"):
+        bare, bare_cpu = bare_pooled(1000, 250, 300 if q else 600, delivery)
+        print(
+            f"bare pooled exchange, {delivery}: {bare:.1f} steps/s = {bare * 1000:.0f} "
+            f"agent·steps/s (main-thread CPU {statistics.mean(bare_cpu):.0f} µs/step/process); "
+            f"run/bare = {big.steps_per_s / bare:.2f}  [{_load()}]",
+            flush=True,
+        )
     mon = big.samples
     rss = [m for _, m in mon.monitor_rss]
     quarters = [rss[min(len(rss) - 1, int(f * len(rss)))] for f in (0.25, 0.5, 0.75)] + rss[-1:]

@@ -8,7 +8,10 @@ liveliness token, declared last, after every subscriber of the pool.
 
 The receiving side is ZenohTransport's, over the pool's *remote* neighbours R (the senders of the
 hosted agents' links that run in other processes): one subscriber per key of R (no wildcard: a
-process then receives only what its agents use), one liveliness subscriber, one neighbour state
+process then receives only what its agents use), each on a FIFO channel that collect reads, so
+no Python code runs on Zenoh's receiving threads for a prediction (a Python callback would take
+the GIL there for every sample, and the pool's main thread would wait for it at each of its K
+puts: docs/scaling.md), one liveliness subscriber, one neighbour state
 machine (:mod:`dat_runtime.transport.neighbours`) for R.  The hosted agents move together, a step
 at a time, so their collect of step m waits for the step-m message of every live remote
 neighbour of any of them, and the rules (timeouts, liveliness, out of step, asking ``latest``)
@@ -42,11 +45,14 @@ from dat_runtime.transport.base import Inbox, LinkCounters
 from dat_runtime.transport.ids import span
 from dat_runtime.transport.neighbours import ANSWER_DEPTH, Neighbours
 from dat_runtime.transport.zenoh_errors import session_gone, undeclare, zenoh_errors
-from dat_runtime.transport.zenoh_transport import ZenohTransport, direct
+from dat_runtime.transport.zenoh_transport import ZenohTransport
 
 __all__ = ["ACK_POLL", "PooledTransport", "telemetry_payloads"]
 
 ACK_POLL = 0.05  # seconds between two looks at the monitor's receipts while a pool waits for them
+# collect looks at the remote neighbours' channels every POLL_MIN s after a look that found
+# payloads, and twice as long after each that found none, up to POLL_MAX s
+POLL_MIN, POLL_MAX = 0.0002, 0.002
 
 _COUNTS = operator.attrgetter(*LinkCounters.__slots__)
 
@@ -111,14 +117,12 @@ class PooledTransport(ZenohTransport):
             vanished_wait=vanished_wait,
         )
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
-        # (j, payload) of each remote prediction, appended by the subscribers' callbacks (Zenoh
-        # threads), which wake collect only once the queue holds ``_wake_at`` payloads (as many as
-        # it still waits for); a liveliness change or an answer wakes it at once
+        # (j, payload) of each remote prediction, pulled by collect from the subscribers' FIFO
+        # channels (:meth:`_pull`); a liveliness change or an answer wakes a waiting collect
         self._raw: deque[tuple[int, bytes]] = deque()
         self._wake = threading.Event()
-        self._wake_at = 1
         self._live_queue: deque[zenoh.Sample] = deque()
-        self._inbox_cap = capacity * max(1, len(remote))
+        self._capacity = int(capacity)
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
         # the last steps' prediction buffers of all hosted agents (publish_all), for the queryables
@@ -146,13 +150,16 @@ class PooledTransport(ZenohTransport):
         block = zenoh.CongestionControl.BLOCK
         try:
             with zenoh_errors(TransportError, f"pool {ids[0]}..: declaring Zenoh entities failed"):
+                # FIFO channels, read by collect: a Python callback would take the GIL on Zenoh's
+                # receiving thread for every sample (module docstring); a full channel holds the
+                # receiving thread, the back-pressure BLOCK congestion control intends
                 self._subs = {
                     j: session.declare_subscriber(
-                        keys.predicted(run, j),
-                        direct(self._on_prediction(j)),
+                        keys.predicted(run, j), zenoh.handlers.FifoChannel(self._capacity)
                     )
                     for j in remote
                 }
+                self._sub_list = list(self._subs.items())
                 self._live_sub = session.liveliness().declare_subscriber(
                     keys.all_alive(run), self._on_liveliness, history=True
                 )
@@ -283,25 +290,28 @@ class PooledTransport(ZenohTransport):
 
     def collect(self, step: int, deadline: float | None = None) -> Inbox:
         """Remote neighbours' step-``step`` predictions (lockstep, or realtime with a deadline):
-        :meth:`ZenohTransport.collect`'s rules, decided by the same state machine.  The queued
-        payloads are decoded together (:meth:`_take_messages`); the rules are ticked when the last
+        :meth:`ZenohTransport.collect`'s rules, decided by the same state machine.  The channels
+        are read every ``POLL_MIN`` to ``POLL_MAX`` seconds (:meth:`_pull`) and the payloads found
+        decoded together (:meth:`_take_messages`); the rules are ticked when the last
         awaited message is in, on a liveliness change or an answer, at the deadline, and otherwise
         at most every ``recheck`` seconds (a tick looks at every awaited remote neighbour)."""
         if self._closed:
             raise TransportError("collect on a closed transport")
-        rules, nb, raw, wake = self._rules, self._rules.nb, self._raw, self._wake
+        rules, nb, wake = self._rules, self._rules.nb, self._wake
         rules.begin(step, time.monotonic(), deadline)
         missing = {j for j in self._neighbours if step not in nb[j].pending}
-        awaited = len(missing)
-        event, ticked = True, -math.inf
+        event, ticked, poll = True, -math.inf, POLL_MIN
         while True:
             # liveliness first, then the queue: a message sent just before its sender's exit is
             # still taken
             event = event or bool(self._live_queue) or bool(self._answers)
             self._poll_liveliness()
             self._take_answers()
-            if raw:
+            if self._pull():
                 missing -= self._take_messages(step)
+                poll = POLL_MIN
+            else:
+                poll = min(2 * poll, POLL_MAX)
             now = time.monotonic()
             late = deadline is not None and now >= deadline
             if event or late or not missing or now - ticked >= self._recheck:
@@ -309,17 +319,16 @@ class PooledTransport(ZenohTransport):
                 self._send(decision.asks)
                 if decision.done:
                     break
-                event, ticked, awaited = False, now, len(decision.waiting)
+                event, ticked = False, now
             wait = self._recheck - (now - ticked)
             if deadline is not None:
                 wait = min(wait, deadline - now)
-            # sleep until the queue holds as many payloads as are awaited (the callbacks count),
+            # sleep until the next look at the channels (sooner after one that found payloads),
             # a liveliness change or an answer, or a timer may have run out
-            self._wake_at = max(1, min(len(missing), awaited))
             wake.clear()
-            if len(raw) >= self._wake_at or self._live_queue or self._answers:
+            if self._live_queue or self._answers:
                 continue
-            wake.wait(max(wait, 0.0))
+            wake.wait(min(max(wait, 0.0), poll))
         return rules.end()
 
     def _take_messages(self, step: int) -> set[int]:
@@ -439,19 +448,14 @@ class PooledTransport(ZenohTransport):
 
     # -- internals -------------------------------------------------------------------------------
 
-    def _on_prediction(self, j: int) -> Any:
-        """The callback of remote neighbour j's prediction subscriber (a Zenoh thread): queue the
-        payload; wake collect once as many are queued as it waits for."""
-        raw, cap, wake = self._raw, self._inbox_cap, self._wake
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            while len(raw) >= cap and not self._closed:
-                time.sleep(0.001)  # back-pressure: hold the delivering thread until collect takes
-            raw.append((j, sample.payload.to_bytes()))
-            if len(raw) >= self._wake_at and not wake.is_set():
-                wake.set()
-
-        return on_sample
+    def _pull(self) -> bool:
+        """Move every payload waiting in the remote neighbours' channels to the queue (each
+        sender's in its order); whether the queue holds any."""
+        raw = self._raw
+        for j, sub in self._sub_list:
+            while (sample := sub.try_recv()) is not None:
+                raw.append((j, sample.payload.to_bytes()))
+        return bool(raw)
 
     def _wake_collect(self) -> None:
         self._wake.set()
