@@ -150,7 +150,7 @@ class Engine:
         context = BUILD / f"context-{os.getpid()}"  # one per session: sessions may overlap
         shutil.rmtree(context, ignore_errors=True)
         context.mkdir()
-        for name in ("Dockerfile", ".dockerignore", "pyproject.toml", "README.md"):
+        for name in ("Dockerfile", ".dockerignore", "pyproject.toml", "README.md", "LICENSE"):
             shutil.copy(ROOT / name, context / name)
         shutil.copytree(
             ROOT / "dat_runtime",
@@ -163,7 +163,7 @@ class Engine:
         digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
         if not stamp.exists() or stamp.read_text() != digest:
             run(sys.executable, "-m", "pip", "wheel", "--quiet", "--wheel-dir", str(wheels),
-                f"{context}[full]", "setuptools>=69", "wheel", timeout=900)  # fmt: skip
+                f"{context}[full]", "setuptools>=77", "wheel", timeout=900)  # fmt: skip
             for own in wheels.glob("dat_runtime-*.whl"):  # the build makes its own from /src
                 own.unlink()
             stamp.write_text(digest)
