@@ -139,8 +139,9 @@ def direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
     A bare Python callable given to a subscriber runs, by zenoh-python's default, on a Python
     thread of its own fed by a channel: one thread per subscriber, woken (a futex, a context
     switch, the GIL taken) for every sample.  A prediction callback only queues the payload, so
-    it runs directly on the receiving thread: at N = 1,000 this saves about 7 % of a pooled
-    process's CPU over all its threads (docs/scaling.md).  A callback given here must not call
+    it runs directly on the receiving thread.  (A pool, which waits for a hundred remote
+    neighbours, reads FIFO channels instead and runs no Python code on Zenoh's threads at all:
+    :mod:`.pooled`, docs/scaling.md.)  A callback given here must not call
     into Zenoh (a reply or a put could block the thread that delivers its own answers); the
     back-pressure of a full inbox then holds the receiving thread itself, as BLOCK congestion
     control intends.
