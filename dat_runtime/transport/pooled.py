@@ -116,13 +116,14 @@ class PooledTransport(ZenohTransport):
             final_step=final_step,
             vanished_wait=vanished_wait,
         )
+        # the rules' per-neighbour counters, the same objects for the transport's life
+        self._counters = {j: s.counters for j, s in self._rules.nb.items()}
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
         # (j, payload) of each remote prediction, pulled by collect from the subscribers' FIFO
         # channels (:meth:`_pull`); a liveliness change or an answer wakes a waiting collect
         self._raw: deque[tuple[int, bytes]] = deque()
         self._wake = threading.Event()
         self._live_queue: deque[zenoh.Sample] = deque()
-        self._capacity = int(capacity)
         self._ask_every = float(ask_every)
         self._hold = bool(hold_when_cut_off)
         # the last steps' prediction buffers of all hosted agents (publish_all), for the queryables
@@ -155,11 +156,10 @@ class PooledTransport(ZenohTransport):
                 # receiving thread, the back-pressure BLOCK congestion control intends
                 self._subs = {
                     j: session.declare_subscriber(
-                        keys.predicted(run, j), zenoh.handlers.FifoChannel(self._capacity)
+                        keys.predicted(run, j), zenoh.handlers.FifoChannel(capacity)
                     )
                     for j in remote
                 }
-                self._sub_list = list(self._subs.items())
                 self._live_sub = session.liveliness().declare_subscriber(
                     keys.all_alive(run), self._on_liveliness, history=True
                 )
@@ -452,7 +452,7 @@ class PooledTransport(ZenohTransport):
         """Move every payload waiting in the remote neighbours' channels to the queue (each
         sender's in its order); whether the queue holds any."""
         raw = self._raw
-        for j, sub in self._sub_list:
+        for j, sub in self._subs.items():
             while (sample := sub.try_recv()) is not None:
                 raw.append((j, sample.payload.to_bytes()))
         return bool(raw)

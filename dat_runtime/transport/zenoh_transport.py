@@ -289,6 +289,8 @@ class ZenohTransport:
             final_step=final_step,
             vanished_wait=vanished_wait,
         )
+        # the rules' per-neighbour counters, the same objects for the transport's life
+        self._counters = {j: s.counters for j, s in self._rules.nb.items()}
         # (j, payload or None: the answer is complete, when the query was asked), filled by the
         # query callbacks
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
@@ -608,7 +610,7 @@ class ZenohTransport:
 
     def counters_view(self) -> Mapping[int, LinkCounters]:
         """The per-neighbour counters themselves (:meth:`Transport.counters_view`)."""
-        return {j: s.counters for j, s in self._rules.nb.items()}
+        return self._counters
 
     def drain_measurements(self, sink: Callable[[int, float], None]) -> int:
         """Pass every queued external measurement z_i(step) to ``sink(step, z)``; return how many.
