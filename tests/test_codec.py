@@ -126,6 +126,56 @@ def test_a_wrong_header_field_is_refused_by_its_own_check(field: str, data) -> N
         _decode(_patch(_pred(), **{field: value}))
 
 
+def _one(payload: bytes, sender: int, step: int, window: int):
+    try:
+        return _decode(payload, sender=sender, step=step, window=window)
+    except CodecError:
+        return None
+
+
+# a batch: valid predictions, each wrong header field, non-finite values, other lengths
+_BATCH_ITEM = st.one_of(
+    st.builds(
+        lambda agent, step, values: _pred(step, agent, values),
+        st.integers(0, 4),
+        st.integers(0, 12),
+        st.lists(st.floats(-1e300, 1e300), min_size=3, max_size=3),
+    ),
+    st.sampled_from(sorted(_WRONG_FIELD)).flatmap(
+        lambda f: _WRONG_FIELD[f][0].map(lambda v, f=f: _patch(_pred(), **{f: v}))
+    ),
+    st.builds(
+        lambda at, bad: _pred(values=[bad if i == at else 1.0 for i in range(3)]),
+        st.integers(0, 2),
+        st.sampled_from([np.nan, np.inf, -np.inf]),
+    ),
+    st.binary(max_size=120),
+    st.builds(lambda cut: _pred()[:cut], st.integers(0, 63)),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    batch=st.lists(st.tuples(_BATCH_ITEM, st.integers(0, 4)), max_size=12),
+    step=st.integers(0, 2**64 - 1) | st.integers(0, 12),
+    window=st.sampled_from([0, 3, 2**62, 2**64]),
+)
+def test_a_batch_decode_takes_exactly_what_decoding_each_payload_takes(batch, step, window) -> None:
+    """decode_predictions (one numpy pass) against decode_prediction of each payload alone."""
+    payloads, senders = [p for p, _ in batch], [j for _, j in batch]
+    ok, steps, values = codec.decode_predictions(
+        payloads, senders, run=RUN, step=step, window=window, n=3
+    )
+    assert len(ok) == len(steps) == len(values) == len(batch)
+    for r, (payload, sender) in enumerate(batch):
+        alone = _one(payload, sender, step, window)
+        assert ok[r] == (alone is not None), (payload, sender)
+        if alone is not None:
+            assert steps[r] == alone.step
+            assert values[r].tobytes() == alone.values.tobytes()
+    assert not values.flags.writeable
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     at=st.integers(0, 2),

@@ -101,8 +101,9 @@ def test_a_realtime_pool_lengthens_its_telemetry_batch_to_stay_under_its_message
 
 
 def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_invalid() -> None:
-    """PooledTransport._take_messages (one numpy pass) hands the rules the same events as decoding
-    each payload with the codec: valid ones kept for their step, the rest counted invalid."""
+    """PooledTransport._take_messages (codec.decode_predictions) hands the rules the same events
+    as decoding each payload with the codec: valid ones kept for their step, the rest counted
+    invalid."""
     run_id, n = codec.run_id("r"), 3
     rules = Neighbours([1, 2, 3], run_id=run_id, n=n, now=0.0, timeout=1.0)
     rules.begin(5, 0.0)
@@ -113,9 +114,7 @@ def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_inv
     ahead = codec.encode_prediction(run_id, 3, 6, [4.0, 5.0, 6.0])
     pool = PooledTransport.__new__(PooledTransport)  # its decoding only, no session
     pool._rules = rules
-    pool._size = codec.payload_size(n)
-    pool._wire = np.zeros(1, dtype=[("h", codec.HEADER_DTYPE), ("v", "<f8", (n,))])
-    pool._zero = np.frombuffer(good, dtype=pool._wire.dtype).copy()
+    pool._run_id, pool._n = run_id, n
     pool._raw = deque([(1, good), (2, wrong_sender), (2, not_finite), (2, short), (3, ahead)])
     taken = pool._take_messages(5)
     assert taken == {1}

@@ -28,6 +28,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import struct
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -48,6 +49,7 @@ __all__ = [
     "encode_prediction",
     "decode",
     "decode_prediction",
+    "decode_predictions",
     "payload_size",
 ]
 
@@ -211,3 +213,44 @@ def decode_prediction(
     return decode(
         payload, kind=Kind.PREDICTION, run=run, sender=sender, step=step, window=window, n=n
     )
+
+
+def decode_predictions(
+    payloads: Sequence[bytes],
+    senders: Sequence[int],
+    *,
+    run: int,
+    step: int,
+    window: int,
+    n: int,
+) -> tuple[list[bool], list[int], NDArray[np.float64]]:
+    """:func:`decode_prediction` of many payloads at once, payload r having arrived on agent
+    ``senders[r]``'s key: returns ``ok`` (whether it accepts payload r), ``steps`` and ``values``
+    (R, n), read-only; ``steps[r]`` and ``values[r]`` mean something only where ``ok[r]``.
+
+    The same checks in one numpy pass over the payloads as rows of 8-byte words: header words 0
+    (magic, version, kind, flags), 1 (sender, n), 2 (run id) and 4 (count, reserved) equal to a
+    well-formed prediction's, word 3 (the step) within the window, the n values finite; a payload
+    of another length is refused whatever it holds."""
+    if not all(0 <= j < 2**32 for j in senders):
+        raise CodecError("a sender id does not fit the header's 32 bits")
+    words = HEADER_SIZE // 8 + n
+    size = 8 * words
+    fit = [len(p) == size for p in payloads]
+    blank = bytes(size)  # fails the magic: keeps the rows in the payloads' order
+    joined = b"".join([p if f else blank for p, f in zip(payloads, fit, strict=True)])
+    w = np.frombuffer(joined, dtype="<u8").reshape(len(payloads), words)
+    t = np.frombuffer(_HEADER.pack(MAGIC, VERSION, Kind.PREDICTION, 0, 0, n, run, 0, n, 0), "<u8")
+    got = w[:, 3]
+    ok = (
+        (w[:, 0] == t[0])
+        & (w[:, 2] == t[2])
+        & (w[:, 4] == t[4])
+        & (w[:, 1] == (np.asarray(senders, dtype=np.uint64) | t[1]))
+        & (got >= np.uint64(max(step - window, 0)))
+        & (got <= np.uint64(min(step + window, _U64 - 1)))
+    )
+    values = w[:, HEADER_SIZE // 8 :].view(_F8)
+    ok &= np.isfinite(values).all(axis=1)
+    ok &= np.asarray(fit, dtype=bool)
+    return ok.tolist(), got.tolist(), values

@@ -138,8 +138,6 @@ class PooledTransport(ZenohTransport):
         h["magic"], h["version"], h["kind"] = codec.MAGIC, codec.VERSION, codec.Kind.PREDICTION
         h["agent"], h["n"], h["run"], h["count"] = ids, n, self._run_id, n
         self._size = self._wire.dtype.itemsize
-        self._zero = np.zeros(1, dtype=self._wire.dtype)  # a well-formed prediction's fixed fields
-        self._zero["h"] = self._wire["h"][0]
         self._pubs: dict[int, Any] = {}
         self._tel_pubs: dict[int, Any] = {}
         self._ack_subs: dict[int, Any] = {}
@@ -300,18 +298,22 @@ class PooledTransport(ZenohTransport):
         rules, nb, wake = self._rules, self._rules.nb, self._wake
         rules.begin(step, time.monotonic(), deadline)
         missing = {j for j in self._neighbours if step not in nb[j].pending}
-        event, ticked, poll = True, -math.inf, POLL_MIN
+        event, ticked, poll, everyone = True, -math.inf, POLL_MIN, True
         while True:
             # liveliness first, then the queue: a message sent just before its sender's exit is
             # still taken
             event = event or bool(self._live_queue) or bool(self._answers)
             self._poll_liveliness()
             self._take_answers()
-            if self._pull():
+            # the first look reads every channel, the later ones only those of the senders still
+            # awaited (each channel is in its sender's order: what waits in one whose step-m
+            # message is in is for later steps, read by the next collect)
+            if self._pull(self._subs if everyone else missing):
                 missing -= self._take_messages(step)
                 poll = POLL_MIN
             else:
                 poll = min(2 * poll, POLL_MAX)
+            everyone = False
             now = time.monotonic()
             late = deadline is not None and now >= deadline
             if event or late or not missing or now - ticked >= self._recheck:
@@ -332,49 +334,30 @@ class PooledTransport(ZenohTransport):
         return rules.end()
 
     def _take_messages(self, step: int) -> set[int]:
-        """Feed every queued payload to the rules, in arrival order, decoded in one numpy pass
-        over those of a prediction's size (any that fails a check of :func:`codec.decode` goes
-        to the rules as it came, which count it ``invalid``); returns the senders whose
-        step-``step`` message is now pending."""
+        """Feed every queued payload to the rules, in arrival order, decoded together
+        (:func:`codec.decode_predictions`; one that fails a check goes to the rules as it came,
+        which count it ``invalid``); returns the senders whose step-``step`` message is now
+        pending."""
         raw, rules = self._raw, self._rules
         items = [raw.popleft() for _ in range(len(raw))]  # one consumer: all of these are there
-        size, zero = self._size, self._zero[0]
-        fit = [len(p) == size for _, p in items]
-        good = [p for (_, p), f in zip(items, fit, strict=True) if f]
-        ok: list[bool] = []
-        batch = None
-        if good:
-            batch = np.frombuffer(b"".join(good), dtype=self._wire.dtype)
-            h, zh = batch["h"], zero["h"]
-            senders = np.asarray([j for (j, _), f in zip(items, fit, strict=True) if f])
-            valid = (
-                (h["magic"] == zh["magic"])
-                & (h["version"] == zh["version"])
-                & (h["kind"] == zh["kind"])
-                & (h["flags"] == 0)
-                & (h["reserved"] == 0)
-                & (h["n"] == zh["n"])
-                & (h["count"] == zh["count"])
-                & (h["run"] == zh["run"])
-                & (h["agent"] == senders)
-                & (h["step"] <= np.uint64(step + 2**62))
-                & np.isfinite(batch["v"]).all(axis=1)
-            )
-            ok = valid.tolist()
-            steps = h["step"].tolist()
-            values = batch["v"]
+        ok, steps, values = codec.decode_predictions(
+            [p for _, p in items],
+            [j for j, _ in items],
+            run=self._run_id,
+            step=step,
+            window=2**62,
+            n=self._n,
+        )
         now = time.monotonic()
         taken: set[int] = set()
-        r = 0
-        for (j, payload), f in zip(items, fit, strict=True):
-            if f and ok[r]:
+        for r, (j, payload) in enumerate(items):
+            if ok[r]:
                 m = steps[r]
                 rules.message_decoded(j, m, values[r], now)
                 if m == step:
                     taken.add(j)
             else:
                 rules.message(j, payload, now)
-            r += f
         nb = rules.nb
         return {j for j in taken if step in nb[j].pending}
 
@@ -448,11 +431,12 @@ class PooledTransport(ZenohTransport):
 
     # -- internals -------------------------------------------------------------------------------
 
-    def _pull(self) -> bool:
-        """Move every payload waiting in the remote neighbours' channels to the queue (each
-        sender's in its order); whether the queue holds any."""
-        raw = self._raw
-        for j, sub in self._subs.items():
+    def _pull(self, senders: Iterable[int]) -> bool:
+        """Move every payload waiting in the channels of the remote neighbours ``senders`` to the
+        queue (each sender's in its order); whether the queue holds any."""
+        raw, subs = self._raw, self._subs
+        for j in senders:
+            sub = subs[j]
             while (sample := sub.try_recv()) is not None:
                 raw.append((j, sample.payload.to_bytes()))
         return bool(raw)
