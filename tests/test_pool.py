@@ -184,15 +184,17 @@ def test_the_agent_command_reports_bad_ids_in_one_line() -> None:
     ],
     ids=["per-link", "per-direction", "latency", "burst"],
 )
-def test_pools_of_unequal_sizes_exchanging_in_memory_equal_the_simulator(overrides) -> None:
+@pytest.mark.parametrize("dense", [True, False], ids=["dense", "per-link-rows"])
+def test_pools_of_unequal_sizes_exchanging_in_memory_equal_the_simulator(overrides, dense) -> None:
     """Pools of 7, 3, 1 and 1 agents of a 12-agent geometric graph, each given only the others'
     predictions of its remote neighbours (some withheld: a lost message), are the simulator's
-    trial 0 when nothing is withheld, and differ from it when a message is."""
+    trial 0 when nothing is withheld, and differ from it when a message is; with either form of
+    the sums over links (PoolCore's ``dense``)."""
     params = paper(*_geometric(12, 0.45), *overrides)
     steps, seed = 150, 11
     burst = params.burst and GilbertElliott(*params.burst)
     pools = [
-        PoolCore(params, ids, seed, latency=params.latency, burst=burst)
+        PoolCore(params, ids, seed, latency=params.latency, burst=burst, dense=dense)
         for ids in ([0, 1, 2, 3, 5, 8, 9], [4, 6, 7], [10], [11])
     ]
     assert sum(len(p.remote) for p in pools) > 0
@@ -209,8 +211,8 @@ def test_pools_of_unequal_sizes_exchanging_in_memory_equal_the_simulator(overrid
             pool.decide_and_apply(m, remote, np.ones(len(pool.remote), dtype=bool))
     np.testing.assert_allclose(x, sim.x[:, 0], atol=1e-9, rtol=0)
     # the same run with the remote messages of the first pool withheld at step 40 is another run
-    again = [PoolCore(params, p.ids.tolist(), seed, latency=params.latency, burst=burst)
-             for p in pools]  # fmt: skip
+    again = [PoolCore(params, p.ids.tolist(), seed, latency=params.latency, burst=burst,
+                      dense=dense) for p in pools]  # fmt: skip
     x_again = np.zeros((steps, 12))
     for m in range(steps):
         sent = {}

@@ -24,6 +24,7 @@ from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from dat_runtime.errors import ConfigError
 from dat_runtime.runtime import protocol
@@ -76,6 +77,10 @@ def pool_main(plan: AgentPlan) -> AgentResult:
     if rt.sensor == "external":
         raise ConfigError("runtime.sensor = 'external' needs one agent per process (--id)")
     keys.validate_run(rt.run)
+    # the pool's product over its links (PoolCore.decide_and_apply) runs on this thread alone:
+    # OpenBLAS splits a product of several hundred rows over a thread per core and keeps those
+    # threads spinning between steps, on the cores the other processes of the run share
+    threadpool_limits(1, user_api="blas")
     hb = open_heartbeat(
         plan.heartbeat,
         plan.heartbeat_s,

@@ -12,8 +12,10 @@ transport delivered it.  The fault shim's draws are made per directed link of th
 decides with its own x̂_i(m) and x̂_j(m − d), none before step d), as
 :class:`~dat_runtime.transport.shim.FaultShim` makes them for one agent.
 
-Loads numpy only (no SciPy: the sums over links are one dense product with the pool's rows of
-the delivered links, K × (K + R) weights).
+Loads numpy only (no SciPy).  The sums over links are, for a small pool, one dense product with
+the K × (K + R) weights of the delivered links; for a large one, the senders' rows gathered per
+link and summed per receiver, whose cost grows with the links L rather than with K·(K + R)
+(:data:`DENSE_PER_LINK`).
 """
 
 from __future__ import annotations
@@ -31,9 +33,14 @@ from dat_runtime.core.params import Mode, Params
 from dat_runtime.core.reference import ReferenceModel, input_table
 from dat_runtime.transport.shim import BurstChannel, GilbertElliott
 
-__all__ = ["PoolCore"]
+__all__ = ["DENSE_PER_LINK", "PoolCore"]
 
 _CHUNK = 256  # steps of the input schedule tabulated at a time
+
+DENSE_PER_LINK = 20
+"""The dense product is used while K·(K + R) ≤ DENSE_PER_LINK · L: a weight of the dense product
+costs about a twentieth of what a gathered link row costs (measured with numpy's OpenBLAS on one
+thread, n = 10: the two cost the same near K = 330 at 16 links per agent)."""
 
 
 class PoolCore:
@@ -51,6 +58,7 @@ class PoolCore:
         latency: int = 0,
         burst: GilbertElliott | None = None,
         start: int = 0,
+        dense: bool | None = None,
     ) -> None:
         self.ids = np.asarray(sorted(ids), dtype=np.int64)
         k = len(self.ids)
@@ -75,8 +83,15 @@ class PoolCore:
         self.link_remote = self._sender_col >= k  # the sender runs in another process
         self._remote_links = np.flatnonzero(self.link_remote)
         self._remote_source = self._sender_col[self._remote_links] - k  # index in ``remote``
-        self._weights = np.zeros((k, k + len(remote)))  # W(m): w_ij(m) at [row of i, row of j]
         counts = np.bincount(self.link_receiver, minlength=k)
+        links = len(recv)
+        self.dense = k * (k + len(remote)) <= DENSE_PER_LINK * links if dense is None else dense
+        # dense: W(m), w_ij(m) at [row of i, row of j]; else the senders' rows of every link and
+        # where each receiver's links begin (the rows with links)
+        self._weights = np.zeros((k, k + len(remote)) if self.dense else (0, 0))
+        self._rows = np.zeros((0, 0) if self.dense else (links, params.stages))
+        self._with_links = np.flatnonzero(counts)
+        self._link_begin = (np.cumsum(counts) - counts)[self._with_links]
         self.degree = counts
         receivers = self.ids[self.link_receiver]
         self._keys = drops.link_keys(seed, 0, receivers, self.link_sender, params.drop_model)
@@ -194,14 +209,23 @@ class PoolCore:
             used = theta.copy()
             used[self._remote_links] &= self._present[stale][self._remote_source]
         self.used = used
-        # Σ_j w_ij (x̂_i − x̂_j) = d̃_i x̂_i − Σ_j w_ij x̂_j, with W(m) the pool's rows of the
-        # delivered links over [hosted rows, remote neighbours] (one product: the cost of a
-        # step is then a few numpy calls whatever the number of links)
-        weights = self._weights
-        weights.fill(0.0)
-        weights[self.link_receiver, self._sender_col] = used
-        sums = weights @ self._ring[stale]
-        cons = weights.sum(axis=1)[:, None] * self.x_out - sums
+        # Σ_j w_ij (x̂_i − x̂_j) = d̃_i x̂_i − Σ_j w_ij x̂_j: a few numpy calls per step whatever
+        # the number of links
+        x_all = self._ring[stale]
+        if self.dense:  # W(m): the pool's rows of the delivered links, [hosted rows, remote]
+            weights = self._weights
+            weights.fill(0.0)
+            weights[self.link_receiver, self._sender_col] = used
+            sums, delivered = weights @ x_all, weights.sum(axis=1)
+        else:  # the sender's row of every link (the links are sorted by receiver), summed
+            rows = self._rows
+            np.take(x_all, self._sender_col, axis=0, out=rows)
+            rows[~used] = 0.0
+            sums = np.zeros_like(self.x_out)
+            if len(rows):
+                sums[self._with_links] = np.add.reduceat(rows, self._link_begin, axis=0)
+            delivered = np.bincount(self.link_receiver, weights=used, minlength=k)
+        cons = delivered[:, None] * self.x_out - sums
         p = self.params
         decide(self.x_out, self.r_out, cons, p.eps, p.alpha, out=self._u)
         if self.line is None:
