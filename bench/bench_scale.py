@@ -14,11 +14,12 @@ run together (agents, monitor, launcher: the largest sum seen while it ran, from
 In the same run:
 
 - the reference, N = 32 single-agent processes (K = 1), as the runtime ran before pools;
-- the bare pooled exchange of the N = 1,000 case: the same processes, the same slices, the same
-  subscriptions (each process subscribes to the keys of its agents' remote neighbours only), one
-  prediction-sized put per hosted agent per step, no algorithm, no monitor; and the run's ratio to
-  it, for two ways of taking the samples: FIFO channels read by the main thread (as the runtime's
-  pools read them) and a Python callback per sample (as issue 16's probe of the exchange did);
+- the bare pooled exchange of each N = 1,000 case (K = 250 and 500): the same processes, the
+  same slices, the same subscriptions (each process subscribes to the keys of its agents' remote
+  neighbours only), one prediction-sized put per hosted agent per step, no algorithm, no monitor;
+  and the run's ratio to it, with the samples taken from FIFO channels read by the main thread
+  (as the runtime's pools read them), and at K = 250 also with a Python callback per sample (as
+  issue 16's probe of the exchange did);
 - the realtime clock at N = 1,000 with a 100 ms period: losses (neighbour messages not in by the
   deadline, from ``summary.json``) and overruns;
 - the monitor at N = 1,000: CPU time per step, resident memory over the run (a quarter, half,
@@ -470,21 +471,25 @@ def main() -> None:
         results[n_agents, k] = r = run_case(n_agents, k, steps)
         print(_row(r), flush=True)
     big, ref = results[1000, 250], results.get((32, 1))
-    against = (
-        f" = {big.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent processes "
-        f"({ref.agent_steps_per_s:.0f})"
-        if ref is not None
-        else ""
-    )
-    print(f"\nN=1000 K=250: {big.agent_steps_per_s:.0f} agent·steps/s{against}", flush=True)
-    for delivery in ("channels", "callbacks"):
-        bare, bare_cpu = bare_pooled(1000, 250, 300 if q else 600, delivery)
-        print(
-            f"bare pooled exchange, {delivery}: {bare:.1f} steps/s = {bare * 1000:.0f} "
-            f"agent·steps/s (main-thread CPU {statistics.mean(bare_cpu):.0f} µs/step/process); "
-            f"run/bare = {big.steps_per_s / bare:.2f}  [{_load()}]",
-            flush=True,
+    for k in sorted(k for n_agents, k in results if n_agents == 1000):
+        r = results[1000, k]
+        against = (
+            f" = {r.agent_steps_per_s / ref.agent_steps_per_s:.1f}× the 32 single-agent "
+            f"processes ({ref.agent_steps_per_s:.0f})"
+            if ref is not None
+            else ""
         )
+        print(f"\nN=1000 K={k}: {r.agent_steps_per_s:.0f} agent·steps/s{against}", flush=True)
+        # the exchange read as the runtime reads it, and (K = 250) with a callback per sample
+        for delivery in ("channels", "callbacks") if k == 250 else ("channels",):
+            bare, bare_cpu = bare_pooled(1000, k, 300 if q else 600, delivery)
+            print(
+                f"bare pooled exchange K={k}, {delivery}: {bare:.1f} steps/s = "
+                f"{bare * 1000:.0f} agent·steps/s (main-thread CPU "
+                f"{statistics.mean(bare_cpu):.0f} µs/step/process); "
+                f"run/bare = {r.steps_per_s / bare:.2f}  [{_load()}]",
+                flush=True,
+            )
     mon = big.samples
     rss = [m for _, m in mon.monitor_rss]
     quarters = [rss[min(len(rss) - 1, int(f * len(rss)))] for f in (0.25, 0.5, 0.75)] + rss[-1:]
