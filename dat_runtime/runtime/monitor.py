@@ -53,7 +53,7 @@ class _EndsLog:
         self._file = None if path is None else open(path, "w+b")
 
     def append(self, agent: int, start: int, end: int, values: NDArray[np.int64]) -> None:
-        rec = _END.pack(agent, start, end, len(values)) + values.astype("<i8").tobytes()
+        rec = _END.pack(agent, start, end, len(values)) + values.astype("<i8", copy=False).tobytes()
         if self._file is None:
             self._mem += rec
         else:
@@ -133,10 +133,11 @@ class _Totals:
         self.processes: dict[int, _Process] = {}  # by start
         self._zero = np.zeros(self._n_counts + len(telemetry.LINK_COUNTERS) * degree, np.int64)
 
-    def take(self, step: int, k: int, counts: NDArray[np.int64], links: NDArray[np.int64]) -> None:
-        start = step + k - (counts[_RECEIVED] + counts[_LOST]) // self.degree if self.degree else 0
+    def take(self, step: int, k: int, values: NDArray[np.int64]) -> None:
+        """A batch of ``k`` steps from ``step`` with its counters ``values`` (int64: the
+        :data:`telemetry.COUNTERS`, then the link counters row by row)."""
+        start = step + k - (values[_RECEIVED] + values[_LOST]) // self.degree if self.degree else 0
         start, end = int(start), step + k
-        values = np.concatenate([counts, np.asarray(links, dtype=np.int64).ravel()])
         self._log.append(self._agent, start, end, values)
         proc = self.processes.get(start)
         if proc is None:
@@ -270,7 +271,7 @@ class TraceAssembler:
             return 0
         n = self.params.stages
         try:
-            rec, counts, links = telemetry.split(values, n, self._degrees[agent])
+            rec, tail = telemetry.split(values, n, self._degrees[agent])
         except ValueError:
             self.rejected += 1
             return 0
@@ -298,7 +299,7 @@ class TraceAssembler:
             self.r_hat[idx, agent] = rec[fresh, n + 1]
             self.have[idx, agent] = True
         self._held_count += new
-        self._totals[agent].take(step, k, counts, links)
+        self._totals[agent].take(step, k, tail)
         self._track(agent, step, stop)
         return new
 

@@ -148,9 +148,9 @@ class Batch:
 
 def split(
     values: NDArray[np.float64], stages: int, degree: int = 0
-) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
-    """A telemetry payload of an agent with ``degree`` neighbours as views and small arrays:
-    the (K, n + 2) records (a view of ``values``), the :data:`COUNTERS` and the (d, 3)
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A telemetry payload of an agent with ``degree`` neighbours: the (K, n + 2) records (a view
+    of ``values``) and its counters as int64, the :data:`COUNTERS` then the ``degree`` rows of
     :data:`LINK_COUNTERS`; raises ValueError as :func:`unpack` does."""
     size = record_size(stages)
     extra = len(COUNTERS) + len(LINK_COUNTERS) * degree
@@ -161,18 +161,15 @@ def split(
     # min: a NaN or a negative value fails it; sum: an infinite one
     if tail.size and not (tail.min() >= 0 and tail.sum() < np.inf):
         raise ValueError("telemetry counters must be finite and non-negative")
-    counts = tail.astype(np.int64)
-    return (
-        values[:body].reshape(-1, size),
-        counts[: len(COUNTERS)],
-        counts[len(COUNTERS) :].reshape(degree, len(LINK_COUNTERS)),
-    )
+    return values[:body].reshape(-1, size), tail.astype(np.int64)
 
 
 def unpack(values: NDArray[np.float64], stages: int, degree: int = 0) -> Batch:
     """Split a telemetry payload of an agent with ``degree`` neighbours; raises ValueError if its
     length does not fit."""
-    rec, counts, links = split(np.asarray(values), stages, degree)
+    rec, tail = split(np.asarray(values), stages, degree)
+    counts = tail[: len(COUNTERS)]
+    links = tail[len(COUNTERS) :].reshape(degree, len(LINK_COUNTERS))
     return Batch(
         x=rec[:, :stages].copy(),
         r=rec[:, stages].copy(),
