@@ -334,8 +334,8 @@ class RestartRouter(_Fault):
 
 
 class CutAgent(_Fault):
-    """Cut agent ``agent`` off the network for ``for_s`` seconds (needs a run whose agents are
-    in network namespaces or containers of their own)."""
+    """Cut agent ``agent`` off the network for ``for_s`` seconds: ``run --router`` stalls the
+    relay its one link, to the router, goes through (:mod:`dat_runtime.runtime.relay`)."""
 
     kind: Literal["cut-agent"]
     agent: int = Field(ge=0)

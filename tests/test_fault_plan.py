@@ -115,8 +115,9 @@ def _check(cfg: config.Config, **kwargs: object) -> None:
         ),
         (
             ["{kind='cut-agent', agent=1, at_step=10, for_s=1.0}"],
-            {"router": True},
-            "faults[0] (cut-agent agent 1): `dat-runtime run` starts every process on this host",
+            {},
+            "faults[0] (cut-agent agent 1): needs a router that run starts (--router): the "
+            "agent's one link, to the router, then goes through a relay that the cut stalls",
         ),
         (
             ["{kind='kill-monitor', at_step=10}"],

@@ -25,6 +25,7 @@ OPTIONS = {
     "kill-agent": ["--restart", "on-failure"],
     "stop-agent": [],
     "monitor-and-router": ["--router"],
+    "cut-agent": ["--router"],
 }
 
 
@@ -135,4 +136,27 @@ def test_monitor_and_router_plan(tmp_path: Path) -> None:
         assert waited >= router.down_s - 2 * HEARTBEAT_S  # every agent held while it was down
     sim = simulate(config.resolve(cfg), trials=1, steps=cfg.run.steps, seed=cfg.run.seed)
     assert np.isfinite(t["x"]).all()
+    np.testing.assert_allclose(t["x"], sim.x[:, 0], atol=1e-9, rtol=0)
+
+
+@pytest.mark.slow
+def test_cut_agent_plan(tmp_path: Path) -> None:
+    """A cut longer than the lease: the router closed the cut agent's session, so its neighbours
+    saw it go and come back, held for it the whole cut (runtime.restart_wait_s), and recovered
+    what the cut held up: nothing is lost, and the run is the simulator's."""
+    cfg, summary, t = _run(tmp_path, "cut-agent")
+    (f,) = cfg.faults
+    assert f.for_s * 1000 > cfg.runtime.lease_ms
+    (rec,) = summary["faults"]["injected"]
+    assert rec["ended_at_s"] - rec["injected_at_s"] >= f.for_s
+    a = summary["faults"]["per_agent"][f.agent]
+    assert (a["failures"], a["restarts"], a["finished"]) == (0, 0, True)
+    degree = len(config.resolve(cfg).neighbours(f.agent))
+    assert a["neighbours_saw_gone"] == a["neighbours_saw_back"] == degree
+    obs = rec["observed"]
+    assert obs["messages_lost"] == 0 == _lost_from(summary, f.agent)
+    assert sum(summary["network"]["per_agent"]["lost"]) == 0
+    for j in ("0", "2"):  # the whole cut, less the heartbeat's resolution
+        assert obs["neighbours_waited_s"][j] >= f.for_s - 2 * HEARTBEAT_S
+    sim = simulate(config.resolve(cfg), trials=1, steps=cfg.run.steps, seed=cfg.run.seed)
     np.testing.assert_allclose(t["x"], sim.x[:, 0], atol=1e-9, rtol=0)

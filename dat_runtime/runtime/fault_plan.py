@@ -9,7 +9,8 @@
   it targets, or of the run: the furthest agent's) or its time (seconds after the common start)
   comes, and records what was injected and when.
 
-The injector only sends signals and starts a router: the restarts that follow a kill are the
+The injector only sends signals, starts a router and cuts and heals the relays of the agents a
+``cut-agent`` cuts (:mod:`~dat_runtime.runtime.relay`): the restarts that follow a kill are the
 supervisors' (:mod:`~dat_runtime.runtime.supervision`), which see a killed process as any
 failed one.  A router it starts again is started from its thread, and a launched process asks
 for SIGTERM when the thread that started it ends (``PR_SET_PDEATHSIG``): so the thread lives
@@ -32,6 +33,7 @@ from typing import Any
 from dat_runtime import config as cfg_mod
 from dat_runtime.errors import ConfigError, DatError
 from dat_runtime.runtime.children import Child
+from dat_runtime.runtime.relay import Relay
 
 __all__ = [
     "CLOSE_WAIT_S",
@@ -49,6 +51,8 @@ HEARTBEAT_S = 0.05
 the resolution of a plan's ``at_step`` under the lockstep clock and of the waits measured."""
 
 _TICK_S = 0.01
+
+_Lasting = cfg_mod.StopAgent | cfg_mod.CutAgent  # a fault with an end, ``for_s`` later
 
 CLOSE_WAIT_S = 5.0
 """How long :meth:`Injector.close` waits for its thread (a router restart under way)."""
@@ -79,11 +83,11 @@ def check_plan(
     monitor_kills = 0
     for i, f in enumerate(cfg.faults):
         where = f"faults[{i}] ({describe(f)})"
-        if isinstance(f, cfg_mod.CutAgent):
+        if isinstance(f, cfg_mod.CutAgent) and not router:
             raise ConfigError(
-                f"{where}: `dat-runtime run` starts every process on this host, where an agent "
-                "cannot be cut off the network alone; cut-agent needs agents in network "
-                "namespaces or containers of their own"
+                f"{where}: needs a router that run starts (--router): the agent's one link, to "
+                "the router, then goes through a relay that the cut stalls; without it the "
+                "agents are linked directly"
             )
         if isinstance(f, cfg_mod.KillAgent):
             if restart != "on-failure":
@@ -181,6 +185,7 @@ class Targets:
     agents: dict[int, Child]
     monitor: Callable[[], Child]
     restart_router: Callable[[float], None] | None = None
+    relays: dict[int, Relay] = field(default_factory=dict)  # of the agents a cut-agent cuts
 
 
 class Injector:
@@ -201,7 +206,8 @@ class Injector:
         self.epoch, self.clock, self.period_s = epoch, clock, period_s
         self.records: list[dict[str, Any]] = []
         self._pending = list(range(len(plan)))
-        self._stopped: list[tuple[float, int, dict[str, Any]]] = []  # (resume at, agent, record)
+        # the stops and cuts under way: (when it ends, the fault, its record)
+        self._stopped: list[tuple[float, _Lasting, dict[str, Any]]] = []
         self._closed = threading.Event()
         self._finished = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="fault-injector", daemon=True)
@@ -263,7 +269,11 @@ class Injector:
                 child.proc.send_signal(signal.SIGKILL)
             else:
                 child.proc.send_signal(signal.SIGSTOP)
-                self._stopped.append((now + f.for_s, f.agent, rec))
+                self._stopped.append((now + f.for_s, f, rec))
+        elif isinstance(f, cfg_mod.CutAgent):
+            rec["pid"] = self.targets.agents[f.agent].proc.pid
+            self.targets.relays[f.agent].cut()  # check_plan: run made the relay
+            self._stopped.append((now + f.for_s, f, rec))
         elif isinstance(f, cfg_mod.KillMonitor):
             child = self.targets.monitor()
             rec["pid"] = child.proc.pid
@@ -280,10 +290,15 @@ class Injector:
             rec["ended_at_step"] = self.progress.run_step()
         return rec
 
-    def _resume(self, agent: int, rec: dict[str, Any]) -> None:
-        child = self.targets.agents[agent]
-        if child.proc.poll() is None:
-            child.proc.send_signal(signal.SIGCONT)
+    def _resume(self, f: _Lasting, rec: dict[str, Any]) -> None:
+        """The end of a stop (SIGCONT) or of a cut (the relay heals)."""
+        agent = f.agent
+        if isinstance(f, cfg_mod.CutAgent):
+            self.targets.relays[agent].heal()
+        else:
+            child = self.targets.agents[agent]
+            if child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGCONT)
         now = time.time()
         rec["ended_at_s"] = round(now - self.epoch, 4)
         rec["ended_time"] = now
@@ -291,18 +306,18 @@ class Injector:
 
     def finish(self) -> None:
         """Inject nothing more (the agents are done); an agent still stopped is still continued
-        when its time comes."""
+        when its time comes, and one still cut off healed."""
         self._finished.set()
 
     def close(self) -> list[dict[str, Any]]:
         """Stop carrying out the plan (what is still pending is not injected); an agent still
-        stopped is continued.  Returns within :data:`CLOSE_WAIT_S` the records, in the order
-        the faults were injected."""
+        stopped is continued, one cut off healed.  Returns within :data:`CLOSE_WAIT_S` the
+        records, in the order the faults were injected."""
         self._finished.set()
         self._closed.set()
         self._thread.join(CLOSE_WAIT_S)
-        for _, agent, rec in self._stopped:
-            self._resume(agent, rec)
+        for _, f, rec in self._stopped:
+            self._resume(f, rec)
         self._stopped.clear()
         return self.records
 

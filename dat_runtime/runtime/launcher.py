@@ -82,6 +82,7 @@ from dat_runtime.runtime.fault_plan import (
     check_plan,
     heartbeat_path,
 )
+from dat_runtime.runtime.relay import Relay
 from dat_runtime.runtime.signals import NotedSignals, Stopped
 from dat_runtime.runtime.supervision import (
     CLOSE_WAIT_S,
@@ -239,8 +240,10 @@ def _launch(
         router=router,
         security=security_dir is not None,
     )
-    if restart == "on-failure" and cfg.runtime.restart_wait_s is None:
-        # a lockstep agent holds while a neighbour that died is restarted (config.RuntimeConfig)
+    cuts = any(isinstance(f, cfg_mod.CutAgent) for f in cfg.faults)
+    if (restart == "on-failure" or cuts) and cfg.runtime.restart_wait_s is None:
+        # a lockstep agent holds while a neighbour that died is restarted, or one cut off is
+        # away (config.RuntimeConfig)
         runtime = cfg.runtime.model_copy(update={"restart_wait_s": cfg.runtime.timeout_s})
         cfg = cfg.model_copy(update={"runtime": runtime})
     if cfg.runtime.journal_dir is None:  # each agent's journal goes with the results
@@ -266,6 +269,9 @@ def _launch(
     router_args = ["router", "--listen", loopback(ports[-1]), "--announce"]
     # through the run's own router: every process is its client
     client = ["--zenoh-mode", "client", "--connect", loopback(ports[-1])] if router else []
+    # an agent a cut-agent fault cuts off reaches the router through a relay of this process's
+    cut_off = sorted({f.agent for f in cfg.faults if isinstance(f, cfg_mod.CutAgent)})
+    relays: dict[int, Relay] = {}
     # the children get their settings from here, not from this process's DAT_* / ZENOH_CONFIG
     env = {k: v for k, v in os.environ.items() if not is_settings_variable(k)}
     env.update(extra_env or {})
@@ -278,6 +284,8 @@ def _launch(
     beats = Path(tempfile.mkdtemp(prefix="dat-run-heartbeats-")) if cfg.faults else None
     t0 = time.monotonic()
     try:
+        for i in cut_off:
+            relays[i] = Relay(("127.0.0.1", ports[-1]), name=f"relay-agent-{i}")
         extra = [arg for ep in connect or () for arg in ("--connect", ep)]
         routers = []
         if router:
@@ -313,7 +321,9 @@ def _launch(
             if beats is not None:
                 args += ["--heartbeat", str(heartbeat_path(beats, i))]
                 args += ["--heartbeat-s", str(HEARTBEAT_S)]
-            if router:
+            if i in relays:
+                args += ["--zenoh-mode", "client", "--connect", relays[i].endpoint]
+            elif router:
                 args += client
             elif layout is not None:
                 args += ["--zenoh-config", str(layout.agent_config(i)), "--zenoh-mode", "client"]
@@ -351,7 +361,9 @@ def _launch(
                 children.append(routers[-1])
                 wait_ready(routers[-1:], ready_timeout)
 
-            targets = Targets(agents, lambda: supervisor.child, restart_router if router else None)
+            targets = Targets(
+                agents, lambda: supervisor.child, restart_router if router else None, relays
+            )
             progress = Progress(beats, n_agents)
             injector = Injector(
                 list(cfg.faults),
@@ -418,5 +430,7 @@ def _launch(
         if supervisor is not None:
             supervisor.close()
         stop_all(children, STOP_GRACE_S)
+        for relay in relays.values():
+            relay.close()
         if beats is not None:
             shutil.rmtree(beats, ignore_errors=True)

@@ -300,7 +300,7 @@ class PlanRun:
             ended_step, what = per_agent[agent]["rejoined_at"], "rejoin"
         elif rec["kind"] == "kill-monitor":
             end, ended_step, what = start, rec["injected_at_step"], "fault"
-        else:  # stop-agent, restart-router: the fault ended when the signal or router came
+        else:  # stop-agent, cut-agent, restart-router: it ended at the SIGCONT, heal, router
             ended_step, what = rec.get("ended_at_step"), "fault_end"
         end = start if end is None else end
         observed["neighbours_waited_s"] = {
