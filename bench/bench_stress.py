@@ -35,6 +35,7 @@ __all__ = ["DEFAULT_FILES", "Tally", "busy_loops", "collect", "main", "run_once"
 
 DEFAULT_FILES = (
     "tests/test_faults.py",
+    "tests/test_fault_plans_run.py",
     "tests/test_recovery.py",
     "tests/test_security.py",
     "tests/test_rogue.py",
