@@ -10,7 +10,6 @@ import json
 import os
 import signal
 import subprocess
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -115,10 +114,8 @@ def test_a_pools_batch_decode_takes_what_the_codec_takes_and_counts_the_rest_inv
     pool = PooledTransport.__new__(PooledTransport)  # its decoding only, no session
     pool._rules = rules
     pool._run_id, pool._n = run_id, n
-    pool._raw = deque([(1, good), (2, wrong_sender), (2, not_finite), (2, short), (3, ahead)])
-    taken = pool._take_messages(5)
-    assert taken == {1}
-    assert not pool._raw
+    items = [(1, good), (2, wrong_sender), (2, not_finite), (2, short), (3, ahead)]
+    assert pool._take_messages(5, items) == {1}
     nb = rules.nb
     assert list(nb[1].pending[5]) == [1.0, 2.0, 3.0] and nb[1].counters.invalid == 0
     assert nb[2].counters.invalid == 3 and not nb[2].pending

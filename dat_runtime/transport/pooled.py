@@ -119,9 +119,8 @@ class PooledTransport(ZenohTransport):
         # the rules' per-neighbour counters, the same objects for the transport's life
         self._counters = {j: s.counters for j, s in self._rules.nb.items()}
         self._answers: deque[tuple[int, bytes | None, float]] = deque()
-        # (j, payload) of each remote prediction, pulled by collect from the subscribers' FIFO
-        # channels (:meth:`_pull`); a liveliness change or an answer wakes a waiting collect
-        self._raw: deque[tuple[int, bytes]] = deque()
+        # collect reads the remote predictions from the subscribers' FIFO channels (:meth:`_pull`);
+        # a liveliness change or an answer wakes a waiting collect
         self._wake = threading.Event()
         self._live_queue: deque[zenoh.Sample] = deque()
         self._ask_every = float(ask_every)
@@ -308,8 +307,8 @@ class PooledTransport(ZenohTransport):
             # the first look reads every channel, the later ones only those of the senders still
             # awaited (each channel is in its sender's order: what waits in one whose step-m
             # message is in is for later steps, read by the next collect)
-            if self._pull(self._subs if everyone else missing):
-                missing -= self._take_messages(step)
+            if items := self._pull(self._subs if everyone else missing):
+                missing -= self._take_messages(step, items)
                 poll = POLL_MIN
             else:
                 poll = min(2 * poll, POLL_MAX)
@@ -333,13 +332,12 @@ class PooledTransport(ZenohTransport):
             wake.wait(min(max(wait, 0.0), poll))
         return rules.end()
 
-    def _take_messages(self, step: int) -> set[int]:
-        """Feed every queued payload to the rules, in arrival order, decoded together
-        (:func:`codec.decode_predictions`; one that fails a check goes to the rules as it came,
-        which count it ``invalid``); returns the senders whose step-``step`` message is now
-        pending."""
-        raw, rules = self._raw, self._rules
-        items = [raw.popleft() for _ in range(len(raw))]  # one consumer: all of these are there
+    def _take_messages(self, step: int, items: list[tuple[int, bytes]]) -> set[int]:
+        """Feed the payloads ``items`` ((sender, payload) pairs) to the rules, in arrival order,
+        decoded together (:func:`codec.decode_predictions`; one that fails a check goes to the
+        rules as it came, which count it ``invalid``); returns the senders whose step-``step``
+        message is now pending."""
+        rules = self._rules
         ok, steps, values = codec.decode_predictions(
             [p for _, p in items],
             [j for j, _ in items],
@@ -431,15 +429,15 @@ class PooledTransport(ZenohTransport):
 
     # -- internals -------------------------------------------------------------------------------
 
-    def _pull(self, senders: Iterable[int]) -> bool:
-        """Move every payload waiting in the channels of the remote neighbours ``senders`` to the
-        queue (each sender's in its order); whether the queue holds any."""
-        raw, subs = self._raw, self._subs
+    def _pull(self, senders: Iterable[int]) -> list[tuple[int, bytes]]:
+        """Every payload waiting in the channels of the remote neighbours ``senders``, as
+        (sender, payload), each sender's in its order."""
+        items, subs = [], self._subs
         for j in senders:
             sub = subs[j]
             while (sample := sub.try_recv()) is not None:
-                raw.append((j, sample.payload.to_bytes()))
-        return bool(raw)
+                items.append((j, sample.payload.to_bytes()))
+        return items
 
     def _wake_collect(self) -> None:
         self._wake.set()
