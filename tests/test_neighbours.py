@@ -345,6 +345,25 @@ def test_start_at_takes_the_kept_answers_for_their_step() -> None:
     assert collect(r, 18, [1.0])[0][1].tobytes() == value(1, 18).tobytes()
 
 
+def test_the_answer_wait_counts_from_this_collect_when_no_time_passed_since_the_last() -> None:
+    """j seen past the step in an earlier collect that began at the same instant as this one is
+    still first seen past it in this one: its answer is waited for from this collect's tick."""
+    r = rules((2,), rejoin=True)
+    for m in (0, 1, 2):
+        if m == 1:
+            r.answer(2, payload(2, 2), 0.0)  # j is at step 2: seen past step 1 at time 0
+        r.begin(m, 0.0)
+        r.tick(0.0)
+        r.end()
+    r.begin(3, 0.0)
+    r.tick(0.0)
+    r.answer(2, payload(2, 4), 0.0)
+    d = r.tick(5.0)
+    assert d.waiting == (2,) and Ask(2, 5.0) in d.asks
+    assert r.tick(5.0 + ANSWER_WAIT * ASK_EVERY - 1e-6).waiting == (2,)
+    assert r.tick(5.0 + ANSWER_WAIT * ASK_EVERY).gave_up == (2,)
+
+
 # -- cut off from the router (client sessions) -----------------------------------------------------
 
 

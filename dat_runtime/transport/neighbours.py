@@ -82,6 +82,7 @@ class Neighbour:
     # to an older query may arrive after a newer one is asked)
     answered_at: float = -math.inf
     past_at: float = -math.inf  # when j was first seen at or past the step being collected
+    past_in: int = -1  # the collect ``past_at`` belongs to (Neighbours' count of collects)
     finished: bool = False  # its message for the run's last step was heard
     recovered: set[int] = field(default_factory=set)  # pending steps that came from answers
     from_answers: deque[int] = field(default_factory=lambda: deque(maxlen=_FROM_ANSWERS))
@@ -133,6 +134,7 @@ class Neighbours:
         self.lockstep = True  # the current collect has no deadline
         self._cut_off_at = -math.inf  # when this session was last seen without a router
         self._start = now  # when the current collect began
+        self._collects = 0  # collects begun
         self._deadline: float | None = None
         self._waiting: tuple[int, ...] = ()
 
@@ -160,7 +162,8 @@ class Neighbours:
             # before, during the outage that lost the message), briefly
             if s.newest - self.step >= ANSWER_DEPTH:
                 return False
-            since = s.past_at
+            # (not seen past it by a tick of this collect yet: from now)
+            since = s.past_at if s.past_in == self._collects else now
             return s.answered_at < since and now < since + ANSWER_WAIT * self._ask_every
         return self.expected(j, now, cut_off=cut_off) and now < s.heard + self.timeout
 
@@ -316,6 +319,7 @@ class Neighbours:
         """A collect for ``step`` starts (``deadline``: realtime, at most until then)."""
         self.step = step
         self.lockstep = deadline is None
+        self._collects += 1
         self._start = now
         self._deadline = deadline
         self._waiting = tuple(self.nb)
@@ -329,11 +333,11 @@ class Neighbours:
             s = self.nb[j]
             if step in s.pending or s.in_step or s.newest is None:
                 continue
-            if step <= s.newest < step + ANSWER_DEPTH and s.past_at < self._start:
+            if step <= s.newest < step + ANSWER_DEPTH and s.past_in != self._collects:
                 # first seen at or past this step in this collect: the wait for an answer that
                 # may hold its message starts now (asked again every ask_every below: right
                 # after a reconnection the first query can find no route to j's queryable yet)
-                s.past_at = now
+                s.past_at, s.past_in = now, self._collects
                 asks.append(self._ask(j, now))
         if self._hold and cut_off and any(not self._token_near(s, now) for s in self.nb.values()):
             self._cut_off_at = now  # the reconnect grace of a vanished neighbour counts from here
