@@ -377,12 +377,24 @@ def test_cut_off_a_vanished_neighbour_is_held_for_as_live_and_silent() -> None:
 
 
 def test_cut_off_the_hold_lasts_the_reconnect_grace_after_the_router_is_back() -> None:
-    r = rules(hold_when_cut_off=True, timeout=100.0)
+    r = rules(hold_when_cut_off=True, timeout=100.0, reconnect_grace=3.0)
     r.begin(0, 0.0)
     r.token_gone(1, 1.0, cut_off=True)
     assert r.tick(4.0, cut_off=True).waiting == (1,)
     assert r.tick(4.0 + 3.0 - 1e-6).waiting == (1,)  # the router is back; the token not yet
     assert r.tick(4.0 + 3.0).gave_up == (1,)
+
+
+def test_cut_off_by_default_the_hold_after_the_router_is_back_is_the_timeout() -> None:
+    """A neighbour whose own reconnection comes seconds after this agent's (each client retries
+    with its own back-off) is still held for, as a live and silent one, until the timeout."""
+    r = rules(hold_when_cut_off=True)
+    r.begin(0, 0.0)
+    r.token_gone(1, 1.0, cut_off=True)
+    assert r.tick(2.0, cut_off=True).waiting == (1,)
+    assert r.tick(2.0 + 5.0).waiting == (1,)  # the router back 5 s ago, the token not yet
+    assert r.tick(TIMEOUT - 1e-6).waiting == (1,)
+    assert r.tick(TIMEOUT).gave_up == (1,)
 
 
 def test_without_the_hold_a_vanished_token_is_gone_even_when_cut_off() -> None:

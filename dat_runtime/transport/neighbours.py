@@ -113,7 +113,7 @@ class Neighbours:
         hold_when_cut_off: bool = False,
         final_step: int | None = None,
         vanished_wait: float = 0.0,
-        reconnect_grace: float = 3.0,
+        reconnect_grace: float | None = None,
     ) -> None:
         self._run_id = run_id
         self._n = n
@@ -125,8 +125,9 @@ class Neighbours:
         self._final_step = final_step  # the run's last step: a neighbour heard at it is done
         self._vanished_wait = float(vanished_wait)
         # a client just reconnected to its router: its neighbours' tokens come back a moment
-        # after the router does
-        self._reconnect_grace = float(reconnect_grace)
+        # after the router does, or after their own reconnection, which each client retries with
+        # its own back-off; by default as long as a live, silent neighbour is waited for
+        self._reconnect_grace = self.timeout if reconnect_grace is None else float(reconnect_grace)
         self.nb: dict[int, Neighbour] = {
             j: Neighbour(in_step=not rejoin, heard=now) for j in sorted(set(neighbours))
         }

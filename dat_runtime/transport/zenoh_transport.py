@@ -82,8 +82,9 @@ apart): it is out of step from then on.
 ``hold_when_cut_off`` (for client sessions, which reach everyone through a router): when this
 session has no router at all, a neighbour whose token vanished is not taken for gone (it vanished
 because *this* agent is cut off, e.g. the router restarts or this host's link is down) and is
-waited for as if it were live and silent, also during 3 s after the router is back (the tokens
-come back a moment after it).  In peer mode a vanished token cannot be told apart from
+waited for as if it were live and silent, also during ``timeout`` seconds after the router is
+back (the tokens come back a moment after it, or after their owners' own reconnection, which each
+client retries with its own back-off).  In peer mode a vanished token cannot be told apart from
 a lost link, so there it always means gone.
 
 Back-pressure: predictions wait in a bounded queue (``capacity`` per neighbour) until the next
