@@ -40,6 +40,7 @@ import pytest
 import zenoh
 
 from dat_runtime import config
+from dat_runtime.runtime.router import block_wait_us
 from dat_runtime.settings import MonitorSettings
 from dat_runtime.sim import simulate
 from dat_runtime.transport.zenoh_transport import make_config
@@ -256,6 +257,9 @@ def _realtime(steps: int, period_ms: int, lead_s: float = 45.0) -> list[str]:
 
 
 AGENTS = [s for s in SERVICES if s.startswith("agent")]
+UNRESPONSIVE = "Unable to push non droppable network message"
+"""What Zenoh logs (an error, in the router's log) when it closes a session whose queue stayed
+full for ``block.wait_before_close``."""
 
 
 def test_a_crashed_agent_container_is_restarted_by_its_policy_and_rejoins(
@@ -550,10 +554,13 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     back: the cut, plus the router's lease (a site-B client learns of the silent cut only then,
     and the router its dead sessions), plus one connection attempt that was under way when the
     cut healed (Zenoh's ``transport/unicast/open_timeout``) and the longest retry back-off.
-    Site A's links (0 ↔ 1) do not cross the cut; a message of a sender whose messages also go
-    to site B (agent 1's predictions, both agents' telemetry) waits at the router for the dead
-    session's queue until that session's lease expires, so they lose at most a lease's steps.
-    Either bound is give or take the steps in flight at either end (3)."""
+    Site A's link (0 ↔ 1) does not cross the cut and loses nothing, unless the router held it:
+    a message of a sender whose messages also go to site B (agent 1's predictions, both agents'
+    telemetry) waits on the router's receiving thread while a dead session's queue is full, for
+    at most the router's ``block.wait_before_close`` (``router.block_wait_us``), after which the
+    router closes that session and says so in its log.  So with no such close in the router's
+    log 0 ↔ 1 loses 0, and with k of them at most k waits' steps.  Each bound is give or take
+    the steps in flight at either end (3)."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
     p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms, lead_s=60.0))
@@ -582,8 +589,14 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     retry_max_s = inspect.signature(make_config).parameters["retry_period_ms"].default[1] / 1000
     low = math.floor((healed - cut) / period) - 3
     high = math.ceil((healed - cut + lease_s + open_s + retry_max_s) / period) + 3
-    site_a = math.ceil(lease_s / period) + 3
-    print(f"\ncut for {healed - cut:.1f} s: site B links {low}..{high}, site A <= {site_a}; {lost}")
+    said = p.compose("logs", "router", check=False)
+    closed = (said.stdout + said.stderr).count(UNRESPONSIVE)
+    wait_s = block_wait_us(int(lease_s * 1000)) / 1e6
+    site_a = closed * (math.ceil(wait_s / period) + 3)
+    print(
+        f"\ncut for {healed - cut:.1f} s: site B links {low}..{high}; sessions the router closed "
+        f"for a full queue: {closed}, site A <= {site_a}; {lost}"
+    )
     assert net["missing_telemetry"] == 0 and summary["complete"] is True
     assert lost[(0, 1)] <= site_a and lost[(1, 0)] <= site_a, lost
     for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:

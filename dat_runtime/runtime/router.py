@@ -11,8 +11,22 @@ Its Zenoh runtime has more threads than Zenoh's default (:data:`RUNTIME_THREADS`
 that received it, and a message with ``CongestionControl.BLOCK`` bound for a session whose link is
 dead (a site cut off) waits there for room in that session's queue, until the session's lease
 expires.  With Zenoh's default of two receiving threads, two such waits stop the router's
-reception on every link, the links that do not cross the cut included, and delay the expiry of
-the dead sessions themselves (it runs on those threads too)."""
+reception on every link, the links that do not cross the cut included.
+
+How long such a wait lasts is bounded by the router's ``block.wait_before_close``
+(:func:`block_wait_us`), not by the dead session's lease: the waiting message holds the lock of
+that session's queue, and closing the session (at its lease, or for any other reason) first takes
+that lock, so it happens only once the wait is over.  When the wait ends with the queue still
+full, Zenoh closes that session (reason ``UNRESPONSIVE``: "Unable to push non droppable network
+message to <zid>. Closing transport!", an error in the router's log), drops what it held, and the
+messages of every other session flow again.  Zenoh's default wait is 5 s, longer than the run's
+lease; the router's is a quarter of the lease, Zenoh's keep-alive interval.  A session whose link
+is alive takes a batch (64 KB) from its queue far sooner than that, so only a session that has
+stopped taking anything is closed; its client reconnects as after any lost link.  The agents' and
+the monitor's own sessions keep Zenoh's default: a process's own put waits for its router as long
+as before.
+
+Zenoh's own log goes to the router's stderr at level ``error`` (``RUST_LOG`` selects others)."""
 
 from __future__ import annotations
 
@@ -32,7 +46,7 @@ from dat_runtime.runtime.signals import Stopped
 from dat_runtime.transport.zenoh_errors import zenoh_errors
 from dat_runtime.transport.zenoh_transport import make_config
 
-__all__ = ["DEFAULT_LISTEN", "router_main"]
+__all__ = ["DEFAULT_LISTEN", "block_wait_us", "router_main"]
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 """Where a router listens when neither the command line nor its config file says."""
@@ -43,6 +57,17 @@ runtimes (Zenoh's defaults: 1, 2 and 1); read by Zenoh when the first session op
 
 DEFAULT_LEASE_MS: int = RuntimeConfig.model_fields["lease_ms"].default
 """The router's lease when none is given: ``runtime.lease_ms``'s default, the agents' lease."""
+
+
+BLOCK_WAIT_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+"""Zenoh's config key (microseconds): how long a ``CongestionControl.BLOCK`` message waits for room
+in a session's queue before Zenoh closes that session."""
+
+
+def block_wait_us(lease_ms: int) -> int:
+    """The router's ``block.wait_before_close`` in microseconds for a session lease of
+    ``lease_ms``: a quarter of the lease (the keep-alive interval, Zenoh's ``keep_alive`` of 4)."""
+    return lease_ms * 1000 // 4
 
 
 def router_main(
@@ -57,13 +82,20 @@ def router_main(
 
     Empty ``net.listen``: the config file's listen endpoints, or :data:`DEFAULT_LISTEN`.
     ``announce``: print ``READY`` once listening (:mod:`.protocol`).  ``heartbeat``: write the
-    heartbeat file there every ``heartbeat_s`` seconds.  ``lease_ms``: the session's lease (module
+    heartbeat file there every ``heartbeat_s`` seconds.  ``lease_ms``: the session's lease, and
+    through :func:`block_wait_us` how long a session's full queue may hold a message (module
     docstring).
     """
     os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_THREADS)
+    zenoh.init_log_from_env_or("error")
     hb = open_heartbeat(heartbeat, heartbeat_s, role="router")
     hb.waiting(10.0, "the Zenoh session")
-    common = {"mode": "router", "connect": net.connect, "config_file": net.config_file}
+    common = {
+        "mode": "router",
+        "connect": net.connect,
+        "config_file": net.config_file,
+        "options": {BLOCK_WAIT_KEY: block_wait_us(lease_ms)},
+    }
     config = make_config(listen=net.listen, lease_ms=lease_ms, **common)
     if not endpoints(config, "listen/endpoints"):
         config = make_config(listen=[DEFAULT_LISTEN], lease_ms=lease_ms, **common)
