@@ -10,6 +10,7 @@
 #   DAT_IMAGE        the runtime image                (dat-runtime:runtime, ../Dockerfile's default)
 #   DAT_ROUTER_HOST  where agents and monitor find the router (router: the service on this host)
 #   DAT_ROUTER_PORT  the router's port, published on this host                            (7447)
+#   DAT_ROUTER_LOG   the router's Zenoh log level (RUST_LOG)                               (error)
 #   DAT_RUN_SET      config overrides for every process: one, or a JSON list   (run.steps=2000)
 #                    e.g. DAT_RUN_SET='["run.steps=5000", "run.seed=3"]'
 #   DAT_AGENT_RESTART  the agents' restart policy: "no", or on-failure with DAT_RUN_SET
@@ -49,6 +50,8 @@ services:
     command: ["router"]
     environment:
       DAT_LISTEN: tcp/0.0.0.0:${DAT_ROUTER_PORT:-7447}
+      # Zenoh's own log: errors, such as a session closed because its queue stayed full
+      RUST_LOG: ${DAT_ROUTER_LOG:-error}
     ports:
       - "${DAT_ROUTER_PORT:-7447}:${DAT_ROUTER_PORT:-7447}"
     restart: unless-stopped

@@ -40,9 +40,11 @@ import pytest
 import zenoh
 
 from dat_runtime import config
+from dat_runtime.runtime import journal_file
 from dat_runtime.runtime.router import block_wait_us
 from dat_runtime.settings import MonitorSettings
 from dat_runtime.sim import simulate
+from dat_runtime.transport import codec
 from dat_runtime.transport.zenoh_transport import make_config
 from tests.conftest import paper, wait_for
 from tests.containers import (  # noqa: F401  (fixtures)
@@ -504,6 +506,34 @@ def test_two_sites_joined_by_the_router(
     assert p.left_behind() == {"containers": [], "networks": [], "volumes": []}
 
 
+def _lost_by_step(
+    journal: Path, neighbours: dict[int, list[int]]
+) -> dict[tuple[int, int], list[tuple[int, int]]]:
+    """From the monitor's journal: per link (receiver i, sender j) of the agents in
+    ``neighbours`` (i → its neighbours in increasing order), the messages it lost, as (first step
+    of the telemetry batch that counted them, how many), from the running counters each batch
+    carries after its records (docs/wire-format.md)."""
+    data = journal.read_bytes()
+    records = journal_file.read(journal, data[8:40])  # the header's digest: this run's own
+    batches: dict[int, dict[int, np.ndarray]] = {i: {} for i in neighbours}
+    for rec in records:
+        if rec.agent in neighbours and rec.payload:
+            head = np.frombuffer(bytes(rec.payload[: codec.HEADER_SIZE]), codec.HEADER_DTYPE)[0]
+            values = np.frombuffer(bytes(rec.payload), "<f8", offset=codec.HEADER_SIZE)
+            batches[rec.agent][int(head["step"])] = values[-3 * len(neighbours[rec.agent]) :]
+    out: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for i, nbs in neighbours.items():
+        before = np.zeros(3 * len(nbs))
+        out.update({(i, j): [] for j in nbs})
+        for first in sorted(batches[i]):
+            links = batches[i][first]
+            for k, j in enumerate(nbs):
+                if (n := int(links[3 * k + 2] - before[3 * k + 2])) > 0:
+                    out[(i, j)].append((first, n))
+            before = links
+    return out
+
+
 def _said(res: subprocess.CompletedProcess[str]) -> list[str]:
     """The container's own stderr lines (podman's log lines, ``time=…``, left out)."""
     return [line for line in res.stderr.splitlines() if line and not line.startswith("time=")]
@@ -554,19 +584,28 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     back: the cut, plus the router's lease (a site-B client learns of the silent cut only then,
     and the router its dead sessions), plus one connection attempt that was under way when the
     cut healed (Zenoh's ``transport/unicast/open_timeout``) and the longest retry back-off.
-    Site A's link (0 ↔ 1) does not cross the cut and loses nothing, unless the router held it:
-    a message of a sender whose messages also go to site B (agent 1's predictions, both agents'
-    telemetry) waits on the router's receiving thread while a dead session's queue is full, for
-    at most the router's ``block.wait_before_close`` (``router.block_wait_us``), after which the
-    router closes that session and says so in its log.  So with no such close in the router's
-    log 0 ↔ 1 loses 0, and with k of them at most k waits' steps.  Each bound is give or take
-    the steps in flight at either end (3)."""
+    Site A's link (0 ↔ 1) does not cross the cut and loses nothing to it.  The one way the cut
+    could reach it: a message of a sender whose messages also go to site B (agent 1's
+    predictions, both agents' telemetry) waits on the router's receiving thread while a dead
+    session's queue is full, for at most the router's ``block.wait_before_close``
+    (``router.block_wait_us``), after which the router closes that session and says so in its
+    log.  A dead session exists from the cut until the router has closed it, at most its lease
+    plus one such wait later.  So from the cut's step to that bound 0 ↔ 1 loses nothing when the
+    router's log shows no such close, and at most one wait's steps per close otherwise.  Each
+    bound is give or take the steps in flight at either end (3).  Outside that window 0 ↔ 1 may
+    lose only what any realtime run on a loaded host loses, messages that came after their
+    step's deadline: no more than the receiver counted late.  When each link lost what is read
+    from the monitor's journal (each telemetry batch carries its agent's running per-link
+    counters)."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
-    p.env["DAT_RUN_SET"] = json.dumps(_realtime(steps, period_ms, lead_s=60.0))
+    run_set = _realtime(steps, period_ms, lead_s=60.0)
+    start_at = float(next(v for v in run_set if v.startswith("runtime.start_at=")).split("=")[1])
+    p.env["DAT_RUN_SET"] = json.dumps(run_set)
     p.compose("up", "-d", "--no-build", "--pull", "never")
     site_b, router = f"{p.name}_site-b", p.container("router")
     wait_for(lambda: _running_step(p, "agent-0") >= 80, 300, "agent 0 past step 80", 0.5)
+    cut_step = math.floor((time.time() - start_at) / (period_ms / 1000))  # the clock's step
     run(p.docker, "network", "disconnect", site_b, router, env=p.env)
     cut = time.monotonic()  # from here until the connect below, site B cannot reach the router
     try:
@@ -593,12 +632,19 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     closed = (said.stdout + said.stderr).count(UNRESPONSIVE)
     wait_s = block_wait_us(int(lease_s * 1000)) / 1e6
     site_a = closed * (math.ceil(wait_s / period) + 3)
+    dead = (cut_step - 3, cut_step + math.ceil((lease_s + wait_s) / period) + 3)
+    when = _lost_by_step(out / "telemetry.journal", {0: [1], 1: [0, 2]})
+    during = {k: sum(n for m, n in when[k] if dead[0] <= m <= dead[1]) for k in [(0, 1), (1, 0)]}
+    late = net["per_agent"]["late"]
     print(
-        f"\ncut for {healed - cut:.1f} s: site B links {low}..{high}; sessions the router closed "
-        f"for a full queue: {closed}, site A <= {site_a}; {lost}"
+        f"\ncut for {healed - cut:.1f} s from step {cut_step}: site B links {low}..{high}; "
+        f"sessions the router closed for a full queue: {closed}, site A <= {site_a} in steps "
+        f"{dead}; lost {lost}; site A's (step, lost) {when[(0, 1)]}, {when[(1, 0)]}; late {late}"
     )
     assert net["missing_telemetry"] == 0 and summary["complete"] is True
-    assert lost[(0, 1)] <= site_a and lost[(1, 0)] <= site_a, lost
+    assert during[(0, 1)] <= site_a and during[(1, 0)] <= site_a, during
+    assert lost[(0, 1)] - during[(0, 1)] <= late[0], (lost, late)
+    assert lost[(1, 0)] - during[(1, 0)] <= late[1], (lost, late)
     for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
         assert low <= lost[link] <= high, (link, lost)
     assert net["per_agent"]["invalid"] == [0, 0, 0, 0]

@@ -18,7 +18,7 @@ How long such a wait lasts is bounded by the router's ``block.wait_before_close`
 that session's queue, and closing the session (at its lease, or for any other reason) first takes
 that lock, so it happens only once the wait is over.  When the wait ends with the queue still
 full, Zenoh closes that session (reason ``UNRESPONSIVE``: "Unable to push non droppable network
-message to <zid>. Closing transport!", an error in the router's log), drops what it held, and the
+message to <zid>. Closing transport!", an error in Zenoh's log), drops what it held, and the
 messages of every other session flow again.  Zenoh's default wait is 5 s, longer than the run's
 lease; the router's is a quarter of the lease, Zenoh's keep-alive interval.  A session whose link
 is alive takes a batch (64 KB) from its queue far sooner than that, so only a session that has
@@ -26,7 +26,8 @@ stopped taking anything is closed; its client reconnects as after any lost link.
 the monitor's own sessions keep Zenoh's default: a process's own put waits for its router as long
 as before.
 
-Zenoh's own log goes to the router's stderr at level ``error`` (``RUST_LOG`` selects others)."""
+Zenoh's own log is on when ``RUST_LOG`` is set (``RUST_LOG=error`` shows such closes;
+deploy/compose.yaml sets it), and goes to the router's stdout, after its ``READY``."""
 
 from __future__ import annotations
 
@@ -87,7 +88,7 @@ def router_main(
     docstring).
     """
     os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_THREADS)
-    zenoh.init_log_from_env_or("error")
+    zenoh.try_init_log_from_env()
     hb = open_heartbeat(heartbeat, heartbeat_s, role="router")
     hb.waiting(10.0, "the Zenoh session")
     common = {
