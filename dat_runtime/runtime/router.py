@@ -8,10 +8,10 @@ reconnecting, after this lease, not after Zenoh's default of 10 s.
 
 Its Zenoh runtime has more threads than Zenoh's default (:data:`RUNTIME_THREADS`, set through
 ``ZENOH_RUNTIME`` unless the environment sets it).  A router forwards a message on the thread
-that received it, and a message with ``CongestionControl.BLOCK`` bound for a session whose link is
-dead (a site cut off) waits there for room in that session's queue, until the session's lease
-expires.  With Zenoh's default of two receiving threads, two such waits stop the router's
-reception on every link, the links that do not cross the cut included.
+that received it, and a message with ``CongestionControl.BLOCK`` bound for a session whose queue
+is full (its link dead, a site cut off: its socket's send buffer and a 64 KB batch are taken)
+waits there for room.  With Zenoh's default of two receiving threads, two such waits stop the
+router's reception on every link, the links that do not cross the cut included.
 
 How long such a wait lasts is bounded by the router's ``block.wait_before_close``
 (:func:`block_wait_us`), not by the dead session's lease: the waiting message holds the lock of
