@@ -41,7 +41,6 @@ import zenoh
 
 from dat_runtime import config
 from dat_runtime.runtime import journal_file
-from dat_runtime.runtime.router import block_wait_us
 from dat_runtime.settings import MonitorSettings
 from dat_runtime.sim import simulate
 from dat_runtime.transport import codec
@@ -587,16 +586,16 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     Site A's link (0 ↔ 1) does not cross the cut and loses nothing to it.  The one way the cut
     could reach it: a message of a sender whose messages also go to site B (agent 1's
     predictions, both agents' telemetry) waits on the router's receiving thread while a dead
-    session's queue is full, for at most the router's ``block.wait_before_close``
-    (``router.block_wait_us``), after which the router closes that session and says so in its
-    log.  A dead session exists from the cut until the router has closed it, at most its lease
-    plus one such wait later.  So from the cut's step to that bound 0 ↔ 1 loses nothing when the
-    router's log shows no such close, and at most one wait's steps per close otherwise.  Each
-    bound is give or take the steps in flight at either end (3).  Outside that window 0 ↔ 1 may
-    lose only what any realtime run on a loaded host loses, messages that came after their
-    step's deadline: no more than the receiver counted late.  When each link lost what is read
-    from the monitor's journal (each telemetry batch carries its agent's running per-link
-    counters)."""
+    session's queue is full.  Such a wait ends only when Zenoh closes that session, after the
+    router's ``block.wait_before_close`` (``router.block_wait_us``; the session's lease cannot
+    end it sooner), and Zenoh logs that close (``RUST_LOG=error``, which compose.yaml sets).  The
+    paper example sends a few KB per second to each site-B session, far less than fills a
+    socket's send buffer and a queue batch within a lease, so the router's log shows no such
+    close: nothing of site A was held.  What 0 ↔ 1 loses then is what any realtime run on a
+    loaded host loses, messages that came after their step's deadline, at any step of the run:
+    no more than the receiver counted late (none was dropped).  The steps at which each link lost
+    are read from the monitor's journal (each telemetry batch carries its agent's running
+    per-link counters) and printed."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
     run_set = _realtime(steps, period_ms, lead_s=60.0)
@@ -630,21 +629,16 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     high = math.ceil((healed - cut + lease_s + open_s + retry_max_s) / period) + 3
     said = p.compose("logs", "router", check=False)
     closed = (said.stdout + said.stderr).count(UNRESPONSIVE)
-    wait_s = block_wait_us(int(lease_s * 1000)) / 1e6
-    site_a = closed * (math.ceil(wait_s / period) + 3)
-    dead = (cut_step - 3, cut_step + math.ceil((lease_s + wait_s) / period) + 3)
     when = _lost_by_step(out / "telemetry.journal", {0: [1], 1: [0, 2]})
-    during = {k: sum(n for m, n in when[k] if dead[0] <= m <= dead[1]) for k in [(0, 1), (1, 0)]}
     late = net["per_agent"]["late"]
     print(
         f"\ncut for {healed - cut:.1f} s from step {cut_step}: site B links {low}..{high}; "
-        f"sessions the router closed for a full queue: {closed}, site A <= {site_a} in steps "
-        f"{dead}; lost {lost}; site A's (step, lost) {when[(0, 1)]}, {when[(1, 0)]}; late {late}"
+        f"sessions the router closed for a full queue: {closed}; lost {lost}; site A's (step, "
+        f"lost) {when[(0, 1)]}, {when[(1, 0)]}; late per agent {late}"
     )
     assert net["missing_telemetry"] == 0 and summary["complete"] is True
-    assert during[(0, 1)] <= site_a and during[(1, 0)] <= site_a, during
-    assert lost[(0, 1)] - during[(0, 1)] <= late[0], (lost, late)
-    assert lost[(1, 0)] - during[(1, 0)] <= late[1], (lost, late)
+    assert closed == 0, said.stdout[-3000:]
+    assert lost[(0, 1)] <= late[0] and lost[(1, 0)] <= late[1], (lost, late)
     for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
         assert low <= lost[link] <= high, (link, lost)
     assert net["per_agent"]["invalid"] == [0, 0, 0, 0]
