@@ -593,9 +593,10 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     socket's send buffer and a queue batch within a lease, so the router's log shows no such
     close: nothing of site A was held.  What 0 ↔ 1 loses then is what any realtime run on a
     loaded host loses, messages that came after their step's deadline, at any step of the run:
-    no more than the receiver counted late (none was dropped).  The steps at which each link lost
-    are read from the monitor's journal (each telemetry batch carries its agent's running
-    per-link counters) and printed."""
+    no more than the receiver counted late (none was dropped), but for the run's last lease of
+    steps, where a late message may come after the receiver's last step, when nothing counts it.
+    The steps at which each link lost are read from the monitor's journal (each telemetry batch
+    carries its agent's running per-link counters)."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
     run_set = _realtime(steps, period_ms, lead_s=60.0)
@@ -638,7 +639,9 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     )
     assert net["missing_telemetry"] == 0 and summary["complete"] is True
     assert closed == 0, said.stdout[-3000:]
-    assert lost[(0, 1)] <= late[0] and lost[(1, 0)] <= late[1], (lost, late)
+    tail = {k: sum(n for m, n in when[k] if m >= steps - lease_s / period) for k in when}
+    assert lost[(0, 1)] <= late[0] + tail[(0, 1)], (lost, late, tail)
+    assert lost[(1, 0)] <= late[1] + tail[(1, 0)], (lost, late, tail)
     for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
         assert low <= lost[link] <= high, (link, lost)
     assert net["per_agent"]["invalid"] == [0, 0, 0, 0]
