@@ -7,9 +7,17 @@
   The store is kept between sessions (buildah's layer cache makes an unchanged build quick); every
   container, network and volume a test makes is removed by that test.
 - **Images**, built offline: a Debian bookworm base made with ``debootstrap`` and imported, the
-  wheels from a local wheelhouse (this environment's pip fills it), ``buildah bud --pull=never``
-  with ``PIP_NO_INDEX=1`` and ``--target runtime`` or ``--target full``.  Each target is built at
-  most once per session, the first time a test asks for it.
+  wheels from a local wheelhouse (this environment's pip fills it) bind-mounted read-only into
+  the build's RUN steps (``--volume``: the wheels are no layer of any stage, and the context holds
+  only what the Dockerfile copies), ``buildah bud --pull=never`` with ``PIP_NO_INDEX=1`` and
+  ``--target runtime`` or ``--target full``.  Each target is built at most once per session, the
+  first time a test asks for it; the two share the build stage's layers.
+- **Cache**: the base's tarball and the wheelhouse (one per digest of pyproject.toml) are the
+  same for every clone of the project, so they live in a cache of the machine's
+  (``DAT_TEST_CACHE``, else ``$XDG_CACHE_HOME/dat-runtime/image``, else
+  ``~/.cache/dat-runtime/image``) and a fresh clone makes neither again; each is written under a
+  name of its own process and renamed into place, so sessions that overlap never see half of
+  one.
 - **Docker API**: :meth:`Engine.docker_host` starts ``podman system service`` on a socket under
   ``BUILD`` once; the Docker CLI and Compose (the compose-go binary) use it through
   ``DOCKER_HOST``.  It is stopped at the end of the session.
@@ -34,7 +42,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 BUILD = ROOT / ".build" / "image"
-BASE_TAR = BUILD / "base-bookworm.tar"
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("DAT_TEST_CACHE"):
+        return Path(os.environ["DAT_TEST_CACHE"])
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "dat-runtime" / "image"
+
+
+CACHE = _cache_dir()
+BASE_TAR = CACHE / "base-bookworm.tar"
 BASE_IMAGE = "localhost/dat-base:bookworm"
 IMAGES = {"runtime": "localhost/dat-runtime:runtime", "full": "localhost/dat-runtime:full"}
 TOOLS = ("debootstrap", "podman", "buildah", "runc", "unshare", "ip", "chroot")
@@ -131,22 +149,30 @@ class Engine:
         return run("buildah", *args, timeout=timeout, env=self.env, check=check)
 
     # -- images --------------------------------------------------------------------------------
-    def _base(self) -> None:
+    def _base_tar(self) -> None:
         """Debian bookworm (minbase + python3, python3-venv), made once and kept as a tarball."""
-        if not BASE_TAR.exists():
-            rootfs = BUILD / "base-rootfs"
-            shutil.rmtree(rootfs, ignore_errors=True)
+        if BASE_TAR.exists():
+            return
+        CACHE.mkdir(parents=True, exist_ok=True)
+        rootfs = CACHE / f"base-rootfs-{os.getpid()}"
+        tmp = CACHE / f"base-bookworm.tar.{os.getpid()}"
+        shutil.rmtree(rootfs, ignore_errors=True)
+        try:
             run("debootstrap", "--variant=minbase", "--include=python3,python3-venv",
                 "bookworm", str(rootfs), timeout=900)  # fmt: skip
-            tmp = BASE_TAR.with_suffix(".tmp")
             run("tar", "-C", str(rootfs), "-cf", str(tmp), ".")
-            tmp.rename(BASE_TAR)
-            shutil.rmtree(rootfs)
+            tmp.rename(BASE_TAR)  # atomic: another session's rename of the same is as good
+        finally:
+            tmp.unlink(missing_ok=True)
+            shutil.rmtree(rootfs, ignore_errors=True)
+
+    def _base(self) -> None:
+        self._base_tar()
         if self.podman("image", "exists", BASE_IMAGE, check=False).returncode != 0:
             self.podman("import", str(BASE_TAR), BASE_IMAGE, timeout=900)
 
     def _context(self) -> Path:
-        """What the Dockerfile copies, plus a wheelhouse of every dependency (full included)."""
+        """What the Dockerfile copies (pyproject.toml, README.md, LICENSE, dat_runtime/)."""
         context = BUILD / f"context-{os.getpid()}"  # one per session: sessions may overlap
         shutil.rmtree(context, ignore_errors=True)
         context.mkdir()
@@ -157,31 +183,46 @@ class Engine:
             context / "dat_runtime",
             ignore=shutil.ignore_patterns("__pycache__", "*.pyc"),
         )
-        # kept between sessions, and filled again only when pyproject.toml has changed
-        wheels = BUILD / "wheelhouse"
-        stamp = wheels / ".pyproject.sha256"
-        digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
-        if not stamp.exists() or stamp.read_text() != digest:
-            run(sys.executable, "-m", "pip", "wheel", "--quiet", "--wheel-dir", str(wheels),
-                f"{context}[full]", "setuptools>=77", "wheel", timeout=900)  # fmt: skip
-            for own in wheels.glob("dat_runtime-*.whl"):  # the build makes its own from /src
-                own.unlink()
-            stamp.write_text(digest)
-        shutil.copytree(wheels, context / ".wheelhouse")
         return context
+
+    def _wheelhouse(self, context: Path) -> Path:
+        """A wheel of every dependency (full included) and of the build's own requirements, for
+        this pyproject.toml (``context`` holds the package that pip reads them from)."""
+        digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()[:16]
+        wheels = CACHE / f"wheelhouse-{digest}"
+        if wheels.is_dir():
+            return wheels
+        CACHE.mkdir(parents=True, exist_ok=True)
+        tmp = CACHE / f"wheelhouse-{digest}.{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            run(sys.executable, "-m", "pip", "wheel", "--quiet", "--wheel-dir", str(tmp),
+                f"{context}[full]", "setuptools>=77", "wheel", timeout=900)  # fmt: skip
+            for own in tmp.glob("dat_runtime-*.whl"):  # the build makes its own from /src
+                own.unlink()
+            try:
+                tmp.rename(wheels)
+            except OSError:  # another session put the same wheelhouse in place first
+                if not wheels.is_dir():
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return wheels
 
     def image(self, target: str) -> str:
         """The image of Dockerfile target ``target`` (runtime or full), built this session."""
         if target not in self._built:
             self._base()
             context = self._context()
+            wheels = self._wheelhouse(context)
             t0 = time.monotonic()
             self.buildah(
                 "bud", "--isolation", "chroot", "--pull=never", "--layers",
                 "--format", "docker",  # OCI format would drop the HEALTHCHECK
                 "--build-arg", f"BASE_IMAGE={BASE_IMAGE}",
                 "--build-arg", "PIP_NO_INDEX=1",
-                "--build-arg", "PIP_FIND_LINKS=/src/.wheelhouse",
+                "--volume", f"{wheels}:/wheelhouse:ro",
+                "--build-arg", "PIP_FIND_LINKS=/wheelhouse",
                 "--target", target, "-t", IMAGES[target], str(context),
                 timeout=1800,
             )  # fmt: skip
