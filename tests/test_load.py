@@ -1,4 +1,9 @@
-"""Load: 32 agent processes on one host, 5,000 lockstep steps (bounded; about two minutes here)."""
+"""Load: 32 agent processes on one host, 5,000 lockstep steps (bounded; about three minutes here).
+
+The run is as long as it is for the memory claim: each agent's resident memory grows in steps
+(allocator arenas, transport buffers) at any point of a run, late ones included, and a bound on
+the growth over a shorter run would say less about a slow leak.
+"""
 
 from __future__ import annotations
 
