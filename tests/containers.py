@@ -52,6 +52,7 @@ def _cache_dir() -> Path:
 
 
 CACHE = _cache_dir()
+WHEELHOUSE_KEEP_S = 86400.0  # a cached wheelhouse not used for this long is removed
 BASE_TAR = CACHE / "base-bookworm.tar"
 BASE_IMAGE = "localhost/dat-base:bookworm"
 IMAGES = {"runtime": "localhost/dat-runtime:runtime", "full": "localhost/dat-runtime:full"}
@@ -191,7 +192,13 @@ class Engine:
         digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()[:16]
         wheels = CACHE / f"wheelhouse-{digest}"
         if wheels.is_dir():
+            os.utime(wheels)  # in use: the pruning below keeps it
             return wheels
+        # the wheelhouses of other pyproject.toml versions not used for a day go (each is a few
+        # hundred MB); one used by a session still under way is younger than that
+        for old in CACHE.glob("wheelhouse-*"):
+            if old.is_dir() and time.time() - old.stat().st_mtime > WHEELHOUSE_KEEP_S:
+                shutil.rmtree(old, ignore_errors=True)
         CACHE.mkdir(parents=True, exist_ok=True)
         tmp = CACHE / f"wheelhouse-{digest}.{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
