@@ -240,8 +240,9 @@ def _launch(
         router=router,
         security=security_dir is not None,
     )
-    cuts = any(isinstance(f, cfg_mod.CutAgent) for f in cfg.faults)
-    if (restart == "on-failure" or cuts) and cfg.runtime.restart_wait_s is None:
+    # an agent a cut-agent fault cuts off reaches the router through a relay of this process's
+    cut_off = sorted({f.agent for f in cfg.faults if isinstance(f, cfg_mod.CutAgent)})
+    if (restart == "on-failure" or cut_off) and cfg.runtime.restart_wait_s is None:
         # a lockstep agent holds while a neighbour that died is restarted, or one cut off is
         # away (config.RuntimeConfig)
         runtime = cfg.runtime.model_copy(update={"restart_wait_s": cfg.runtime.timeout_s})
@@ -269,8 +270,6 @@ def _launch(
     router_args = ["router", "--listen", loopback(ports[-1]), "--announce"]
     # through the run's own router: every process is its client
     client = ["--zenoh-mode", "client", "--connect", loopback(ports[-1])] if router else []
-    # an agent a cut-agent fault cuts off reaches the router through a relay of this process's
-    cut_off = sorted({f.agent for f in cfg.faults if isinstance(f, cfg_mod.CutAgent)})
     relays: dict[int, Relay] = {}
     # the children get their settings from here, not from this process's DAT_* / ZENOH_CONFIG
     env = {k: v for k, v in os.environ.items() if not is_settings_variable(k)}
