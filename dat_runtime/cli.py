@@ -620,8 +620,8 @@ def run(
         Path | None,
         typer.Option(
             "--faults",
-            help="Fault plan to carry out: a TOML file of [[faults]] tables (and any config "
-            "sections it needs), laid over the config (docs/faults.md).",
+            help=f"Fault plan to carry out: a TOML file of {escape('[[faults]]')} tables (and any "
+            "config sections it needs), laid over the config (docs/faults.md).",
             show_default=False,
         ),
     ] = None,

@@ -262,3 +262,33 @@ def test_every_command_refuses_bad_input_in_one_line(
     assert out.returncode == 2, out.stderr
     assert out.stderr.startswith(message), out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and out.stdout == ""
+
+
+def test_every_options_help_is_shown_as_written() -> None:
+    """Brackets in a help text ("a TOML file of [[faults]] tables", "[HOST[:PORT]]") reach the
+    screen as written: the help is rendered with rich markup, which takes an unescaped ``[word]``
+    for a tag."""
+    import typer
+
+    from dat_runtime.cli import app
+
+    root = typer.main.get_command(app)
+    commands = [([name], cmd) for name, cmd in root.commands.items()]  # type: ignore[attr-defined]
+    commands += [
+        ([name, sub], c)
+        for name, cmd in root.commands.items()  # type: ignore[attr-defined]
+        for sub, c in getattr(cmd, "commands", {}).items()
+    ]
+    checked = 0
+    for path, cmd in commands:
+        texts = [p.help for p in cmd.params if getattr(p, "help", None) and "[" in p.help]
+        if not texts:
+            continue
+        out = cli(*path, "--help", env={"COLUMNS": "2000", "TERMINAL_WIDTH": "2000"})
+        assert out.returncode == 0, out.stderr
+        shown = " ".join(out.stdout.split())
+        for text in texts:
+            written = text.replace("\\[", "[")  # rich's escape of a bracket
+            assert " ".join(written.split()) in shown, (path, text)
+            checked += 1
+    assert checked >= 2  # run --faults and the --rerun options at least
