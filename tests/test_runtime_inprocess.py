@@ -11,6 +11,7 @@ from dat_runtime.runtime import telemetry
 from dat_runtime.runtime.monitor import TraceAssembler
 from dat_runtime.runtime.sensor import SimulatedSensor
 from dat_runtime.sim import simulate
+from dat_runtime.transport.base import LinkCounters
 
 from .conftest import paper
 from .helpers import inprocess_run
@@ -187,7 +188,36 @@ def test_counters_add_up_over_an_agents_processes(order: str) -> None:
     delivered, dropped, lost = asm.link_counters[(0, 1)].tolist()
     assert (delivered, dropped, lost) == (14 + 13, 14 + 12, 7)
     # what an incomplete run's closing message names: agent 0's gap, the others' whole run
-    assert asm.missing_ranges(most=2).startswith("agent 0: 30-39, 70-99; agent 1: 0-99;")
+    assert asm.missing_ranges(most=2) == "agent 0: 30-39, 70-99; agents 1-3: 0-99"
+
+
+def test_an_incomplete_runs_message_names_each_gap_once_for_the_agents_that_share_it() -> None:
+    """The closing line of an incomplete run stays one short line at any N: agents missing the
+    same steps are one entry, and past the entries shown the rest are counted."""
+    params = paper(
+        "graph={kind='ring', agents=40}",
+        "algorithm.stages=3",
+        "reference.initial={kind='uniform', low=0.0, high=1.0, seed=1}",
+        "reference.input={kind='zero'}",
+    )
+    asm = TraceAssembler(params, 100)
+
+    def batch(step: int) -> np.ndarray:  # 10 steps of an agent with 2 neighbours
+        rec = [telemetry.record(np.zeros(3), 1.0, 2.0) for _ in range(10)]
+        return telemetry.pack(rec, LinkCounters(received=2 * (step + 10)), [(step + 10, 0, 0)] * 2)
+
+    for i in range(30):  # 0-19 whole, 20-29 without steps 50-59, 30-39 nothing, 35 steps 0-9
+        for step in range(0, 100, 10):
+            if i < 20 or step != 50:
+                asm.add(i, step, batch(step))
+    asm.add(35, 0, batch(0))
+    assert asm.missing() == 10 * 10 + 9 * 100 + 90
+    expect = ["agents 20-29: 50-59", "agents 30-34,36-39: 0-99", "agent 35: 10-99"]
+    assert asm.missing_ranges() == "; ".join(expect)
+    assert asm.missing_ranges(groups=2) == "; ".join(
+        [*expect[:2], "1 more agent missing other steps"]
+    )
+    assert asm.missing_ranges(groups=1) == f"{expect[0]}; 10 more agents missing other steps"
 
 
 def test_a_first_process_that_sent_one_batch_is_told_apart() -> None:

@@ -23,6 +23,7 @@ from dat_runtime import results
 from dat_runtime.core import theory
 from dat_runtime.core.params import Params
 from dat_runtime.runtime import telemetry
+from dat_runtime.transport.ids import span
 
 __all__ = ["Live", "TraceAssembler"]
 
@@ -403,23 +404,29 @@ class TraceAssembler:
         """(step, agent) records of the whole run not received (yet)."""
         return self.steps * self.params.n_agents - self._held_count
 
-    def missing_ranges(self, most: int = 3) -> str:
+    def missing_ranges(self, most: int = 3, groups: int = 8) -> str:
         """Which steps are missing, per agent ("agent 2: 250-259, 300-309"; at most ``most``
-        ranges each), for the closing message of an incomplete run."""
-        parts = []
-        for i in range(self.params.n_agents):
-            have = np.zeros(self.steps, dtype=bool)
-            have[: len(self.have)] = self.have[:, i]
-            gone = np.flatnonzero(~have)
-            if not gone.size:
-                continue
+        ranges each), for the closing message of an incomplete run.  Agents missing the same
+        steps share one entry ("agents 0-249: 0-2999"), and past ``groups`` entries the rest are
+        counted, so the line stays short at any N."""
+        have = np.zeros((self.steps, self.params.n_agents), dtype=bool)
+        have[: len(self.have)] = self.have[: self.steps]
+        by_gaps: dict[str, list[int]] = {}
+        for i in np.flatnonzero(~have.all(axis=0)).tolist():
+            gone = np.flatnonzero(~have[:, i])
             cuts = np.flatnonzero(np.diff(gone) > 1)
             firsts = np.concatenate([[gone[0]], gone[cuts + 1]])
             lasts = np.concatenate([gone[cuts], [gone[-1]]])
             shown = [f"{a}-{b}" if b > a else f"{a}" for a, b in zip(firsts, lasts, strict=True)]
             more = f" and {len(shown) - most} more" if len(shown) > most else ""
-            parts.append(f"agent {i}: {', '.join(shown[:most])}{more}")
-        return "; ".join(parts)
+            by_gaps.setdefault(f"{', '.join(shown[:most])}{more}", []).append(i)
+        parts = [
+            f"agent{'s' if len(ids) > 1 else ''} {span(ids)}: {gaps}"
+            for gaps, ids in by_gaps.items()
+        ]
+        rest = sum(len(ids) for ids in list(by_gaps.values())[groups:])
+        tail = [f"{rest} more agent{'s' if rest > 1 else ''} missing other steps"] if rest else []
+        return "; ".join(parts[:groups] + tail)
 
     def write(
         self, out: Path, *, config: dict[str, Any], source: dict[str, Any], all_stages: bool = False
