@@ -19,7 +19,7 @@ from dat_runtime.dashboard.sink import parse_target, read_components, read_scala
 from dat_runtime.errors import ConfigError
 from dat_runtime.sim import link_deliveries
 
-from .helpers import cli, start, trace
+from .helpers import children, cli, start, trace
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 
@@ -245,13 +245,30 @@ def test_serve_binds_loopback_prints_the_url_and_stops_on_ctrl_c(tmp_path: Path)
         assert url, "no URL printed"
         with urllib.request.urlopen(url.split("?")[0], timeout=10) as page:
             assert page.status == 200 and b"<html" in page.read(4096).lower()
+        viewer = _descendants(proc.pid)
+        assert any("--serve-web" in _cmdline(pid) for pid in viewer), viewer
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
-    found = subprocess.run(["pgrep", "-f", "rerun --serve-web"], capture_output=True, text=True)
-    assert found.stdout.strip() == ""
+    # the viewer the run started is stopped and reaped before the run exits
+    assert [pid for pid in viewer if Path(f"/proc/{pid}").exists()] == []
+
+
+def _descendants(pid: int) -> list[int]:
+    """The PIDs of ``pid``'s children, theirs, and so on."""
+    out = []
+    for child in children(pid):
+        out += [child, *_descendants(child)]
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
 
 
 def test_plot_writes_the_paper_figures(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
