@@ -16,7 +16,7 @@ by the engine's policy (it rejoins; the monitor's ``faults`` section records it)
 frozen past the lease (unhealthy, then healthy again), the router restarted under lockstep (the
 clients come back, the trace is the simulator's) and, with deploy/compose.sites.yaml, the router
 cut from site B under the realtime clock (the outage's messages lost, within bounds derived from
-the lease and Zenoh's connection settings).  A test that fails keeps every container's log.
+the lease and Zenoh's connection settings; nothing on site A's link).  A test that fails keeps every container's log.
 """
 
 from __future__ import annotations
@@ -583,20 +583,20 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     back: the cut, plus the router's lease (a site-B client learns of the silent cut only then,
     and the router its dead sessions), plus one connection attempt that was under way when the
     cut healed (Zenoh's ``transport/unicast/open_timeout``) and the longest retry back-off.
-    Site A's link (0 ↔ 1) does not cross the cut and loses nothing to it.  The one way the cut
-    could reach it: a message of a sender whose messages also go to site B (agent 1's
-    predictions, both agents' telemetry) waits on the router's receiving thread while a dead
-    session's queue is full.  Such a wait ends only when Zenoh closes that session, after the
-    router's ``block.wait_before_close`` (``router.block_wait_us``; the session's lease cannot
-    end it sooner), and Zenoh logs that close (``RUST_LOG=error``, which compose.yaml sets).  The
-    paper example sends a few KB per second to each site-B session, far less than fills a
-    socket's send buffer and a queue batch within a lease, so the router's log shows no such
-    close: nothing of site A was held.  What 0 ↔ 1 loses then is what any realtime run on a
-    loaded host loses, messages that came after their step's deadline, at any step of the run:
-    no more than the receiver counted late (none was dropped), but for the run's last lease of
-    steps, where a late message may come after the receiver's last step, when nothing counts it.
-    The steps at which each link lost are read from the monitor's journal (each telemetry batch
-    carries its agent's running per-link counters)."""
+    Site A's link (0 ↔ 1) does not cross the cut and loses nothing: no message, and none of its
+    agents' messages comes late.  The one way the cut could reach it: a message of a sender whose
+    messages also go to site B (agent 1's predictions, both agents' telemetry) waits on the
+    router's receiving thread while a dead session's queue is full.  Such a wait ends only when
+    Zenoh closes that session, after the router's ``block.wait_before_close``
+    (``router.block_wait_us``; the session's lease cannot end it sooner), and Zenoh logs that
+    close (``RUST_LOG=error``, which compose.yaml sets).  The paper example sends a few KB per
+    second to each site-B session, far less than fills a socket's send buffer and a queue batch
+    within a lease, so the router's log shows no such close.  Nor does anything else make a site-A
+    message miss its step's deadline: each agent makes its first step's tables before the common
+    start (agent_process), so no step costs more than any other, and the test looks into no
+    container while the run goes (a ``podman exec`` costs the host more CPU than a step of every
+    agent).  The steps at which each link lost are read from the monitor's journal (each
+    telemetry batch carries its agent's running per-link counters), and said if any is lost."""
     p, steps, period_ms, cut_s = project, 300, 100, 4.0
     p.files = (COMPOSE, ROOT / "deploy" / "compose.sites.yaml")
     run_set = _realtime(steps, period_ms, lead_s=60.0)
@@ -604,7 +604,9 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     p.env["DAT_RUN_SET"] = json.dumps(run_set)
     p.compose("up", "-d", "--no-build", "--pull", "never")
     site_b, router = f"{p.name}_site-b", p.container("router")
-    wait_for(lambda: _running_step(p, "agent-0") >= 80, 300, "agent 0 past step 80", 0.5)
+    # the cut comes at step 80 of the common clock, and nothing looks into the containers while
+    # the run goes: a `podman exec` costs the host more CPU than a step of every agent
+    time.sleep(max(0.0, start_at + 80 * period_ms / 1000 - time.time()))
     cut_step = math.floor((time.time() - start_at) / (period_ms / 1000))  # the clock's step
     run(p.docker, "network", "disconnect", site_b, router, env=p.env)
     cut = time.monotonic()  # from here until the connect below, site B cannot reach the router
@@ -613,6 +615,7 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     finally:
         healed = time.monotonic()
         run(p.docker, "network", "connect", "--alias", "router", site_b, router, env=p.env)
+    time.sleep(max(0.0, start_at + steps * period_ms / 1000 - time.time()))  # the run's last step
     _all_exit_0(p, [*AGENTS, "monitor"], 600)
     for s in AGENTS:  # each started before the common start: every step of the run was its own
         said = p.compose("logs", s, check=False)
@@ -639,9 +642,8 @@ def test_the_router_cut_from_site_b_mid_run_counts_the_outage_as_lost_on_its_lin
     )
     assert net["missing_telemetry"] == 0 and summary["complete"] is True
     assert closed == 0, said.stdout[-3000:]
-    tail = {k: sum(n for m, n in when[k] if m >= steps - lease_s / period) for k in when}
-    assert lost[(0, 1)] <= late[0] + tail[(0, 1)], (lost, late, tail)
-    assert lost[(1, 0)] <= late[1] + tail[(1, 0)], (lost, late, tail)
+    assert lost[(0, 1)] == lost[(1, 0)] == 0, (lost, when, late)
+    assert late[0] == late[1] == 0, (late, when)
     for link in [(1, 2), (2, 1), (2, 3), (3, 2)]:
         assert low <= lost[link] <= high, (link, lost)
     assert net["per_agent"]["invalid"] == [0, 0, 0, 0]

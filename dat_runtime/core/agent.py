@@ -94,6 +94,11 @@ class AgentCore:
         self._coef: list[NDArray[np.float64]] = []  # (α, −(ε k + α)) for k delivered predictions
         self._u, self._acc = np.zeros(params.stages), np.zeros(params.stages)
 
+    def prepare(self, m: int) -> None:
+        """Make step m's predictor inputs now (their table's chunk from m on), so that step m's
+        ``predict`` later costs what any step's does; the state is unchanged."""
+        self._v[m]
+
     def predict(self, m: int, z: float | None) -> NDArray[np.float64]:
         """Step m, first half: estimate the reference and predict to m+τ; returns x̂_i(m+τ|m).
 

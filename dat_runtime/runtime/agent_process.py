@@ -171,10 +171,18 @@ def agent_main(plan: AgentPlan) -> AgentResult:
             for m in range(start):  # the simulated world went on while this agent was down
                 sensor.read(m)
                 sensor.advance(m)
+        core = AgentCore(params, agent_id, plan.mode, kalman=rt.kalman, command=shim.command)
+        # the first step's tables (inputs, drops, draws: a chunk of steps each) are made before
+        # the clock starts, so that the first step costs what any step does: under the realtime
+        # clock every agent's first step starts at the same instant, with a deadline
+        core.prepare(start)
+        shim.theta(start)
+        if isinstance(sensor, SimulatedSensor):
+            sensor.prepare(start)
         if isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
         result = run_agent(
-            AgentCore(params, agent_id, plan.mode, kalman=rt.kalman, command=shim.command),
+            core,
             shim,
             clock,
             sensor,

@@ -49,6 +49,12 @@ class SimulatedSensor:
         self._v = ScheduleCache(params.inputs[agent_id])
         self._w = 0.0
 
+    def prepare(self, m: int) -> None:
+        """Make step m's draws and input now (their tables' chunk from m on), so that reading
+        step m later costs what any step does; values and state are unchanged."""
+        self._normals[m]
+        self._v.value(m)
+
     def read(self, m: int) -> tuple[float | None, float]:
         """(z(m), r(m)): z(m) = h r(m) + ϑ(m)  (eq3-4)."""
         n_v, n_w = self._normals[m]
