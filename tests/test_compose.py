@@ -16,7 +16,8 @@ by the engine's policy (it rejoins; the monitor's ``faults`` section records it)
 frozen past the lease (unhealthy, then healthy again), the router restarted under lockstep (the
 clients come back, the trace is the simulator's) and, with deploy/compose.sites.yaml, the router
 cut from site B under the realtime clock (the outage's messages lost, within bounds derived from
-the lease and Zenoh's connection settings; nothing on site A's link).  A test that fails keeps every container's log.
+the lease and Zenoh's connection settings; nothing on site A's link).  A test that fails keeps
+every container's log.
 """
 
 from __future__ import annotations
