@@ -37,6 +37,7 @@ RUN /opt/dat/bin/python -m pip uninstall --yes --quiet setuptools pip \
     && rm -rf pyarrow/include pyarrow/tests pyarrow/src numpy/*/tests numpy/tests \
         pyarrow/libarrow_flight.so* pyarrow/_flight.* pyarrow/flight.py \
         pyarrow/libarrow_s3.so* pyarrow/_s3fs.* pyarrow/_gcsfs.* pyarrow/_azurefs.* \
+        pyarrow/libarrow_gcs.so* pyarrow/libarrow_azure.so* \
         pyarrow/_hdfs.* pyarrow/_orc.* pyarrow/orc.py \
         pyarrow/libarrow_python.so pyarrow/libarrow_python.so.*.*.* \
         pyarrow/libarrow_python_flight.so* pyarrow/libarrow_python_parquet_encryption.so.*.*.* \

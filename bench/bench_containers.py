@@ -1,10 +1,12 @@
 """The paper example's step rate in containers against the same run on the host, in one run.
 
-    sudo python bench/bench_containers.py [--steps T]
+    sudo python bench/bench_containers.py [--steps T] [--repeat R]
 
 Runs ``dat-runtime run`` on the host, then deploy/compose.yaml (router, 4 agents, monitor, each in
 its own container from the runtime image) with the same steps and seed, and prints the slowest
-agent's step rate of each (as each agent reports it in its closing line) and their ratio.  Also
+agent's step rate of each (as each agent reports it in its closing line) and their ratio; R times
+(3 by default), host and containers in turn, with the median of the R ratios: a run of the paper
+example lasts a few seconds, and one pair of them moves with whatever else the host does.  Also
 the image's size and its pull size (its layers gzip-compressed, as a registry sends them).
 
 It uses the container engine of tests/containers.py (podman with runc, a store of its own under
@@ -19,10 +21,10 @@ import json
 import re
 import shutil
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
-import time
 import zlib
 from pathlib import Path
 
@@ -44,7 +46,7 @@ def _slowest(text: str) -> float:
 def host_rate(steps: int, seed: int, tmp: Path) -> float:
     res = subprocess.run(
         [sys.executable, "-m", "dat_runtime", "run", "--steps", str(steps), "--seed", str(seed),
-         "--out", str(tmp / "host")],
+         "--out", str(tmp / "host"), "--overwrite"],
         capture_output=True, text=True, timeout=1800,
     )  # fmt: skip
     if res.returncode != 0:
@@ -54,8 +56,9 @@ def host_rate(steps: int, seed: int, tmp: Path) -> float:
 
 def container_rate(engine: Engine, image: str, steps: int, seed: int, tmp: Path) -> float:
     plugins = tmp / "docker" / "cli-plugins"
-    plugins.mkdir(parents=True)
-    (plugins / "docker-compose").symlink_to(str(compose_binary()))
+    if not (plugins / "docker-compose").exists():
+        plugins.mkdir(parents=True)
+        (plugins / "docker-compose").symlink_to(str(compose_binary()))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -73,14 +76,12 @@ def container_rate(engine: Engine, image: str, steps: int, seed: int, tmp: Path)
         subprocess.run([*compose, "up", "-d", "--no-build", "--pull", "never"], env=env,
                        check=True, capture_output=True, timeout=600)  # fmt: skip
         names = [f"datbench-agent-{i}-1" for i in range(4)] + ["datbench-monitor-1"]
-        end = time.monotonic() + 1800
-        while any(
-            engine.podman("inspect", n, "--format", "{{.State.Status}}").stdout.strip() != "exited"
-            for n in names
-        ):
-            if time.monotonic() > end:
-                raise SystemExit("the containers' run did not end")
-            time.sleep(2)
+        # one waiting podman, which looks at the containers every 250 ms in-process: an inspect
+        # per container every few seconds would cost the host CPU (a podman process each) while
+        # the agents run
+        res = engine.podman("wait", *names, timeout=1800, check=False)
+        if res.returncode != 0:
+            raise SystemExit(f"podman wait: {res.stderr}")
         logs = "".join(engine.podman("logs", n).stderr + engine.podman("logs", n).stdout
                        for n in names[:4])  # fmt: skip
         return _slowest(logs)
@@ -106,22 +107,31 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3, help="host/containers pairs (default 3)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat: must be at least 1")
     engine = Engine()
+    pairs: list[tuple[float, float]] = []
     try:
         image = engine.image("runtime")
         with tempfile.TemporaryDirectory(prefix="dat-bench-containers-") as d:
             tmp = Path(d)
-            host = host_rate(args.steps, args.seed, tmp)
-            cont = container_rate(engine, image, args.steps, args.seed, tmp)
+            print(f"paper example, {args.steps} lockstep steps, slowest agent's step rate:")
+            for k in range(args.repeat):
+                host = host_rate(args.steps, args.seed, tmp)
+                cont = container_rate(engine, image, args.steps, args.seed, tmp)
+                pairs.append((host, cont))
+                print(f"  {k + 1}/{args.repeat}: host {host:6.0f} steps/s, containers {cont:6.0f} "
+                      f"steps/s (each process in its own container, via the router), ratio "
+                      f"{cont / host:.2f}", flush=True)  # fmt: skip
             size = engine.size_mb(image)
             pull = pull_mb(engine, image, tmp)
     finally:
         engine.close()
-    print(f"paper example, {args.steps} lockstep steps, slowest agent's step rate:")
-    print(f"  host        {host:8.0f} steps/s")
-    print(f"  containers  {cont:8.0f} steps/s  (each process in its own container, via the router)")
-    print(f"  ratio containers / host: {cont / host:.2f}")
+    ratios = [c / h for h, c in pairs]
+    print(f"  ratio containers / host: median {statistics.median(ratios):.2f} "
+          f"(from {min(ratios):.2f} to {max(ratios):.2f})")  # fmt: skip
     print(f"runtime image: {size:.0f} MB, pull size (layers gzip-compressed) {pull:.0f} MB")
 
 
