@@ -12,7 +12,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +31,9 @@ FIGURES = ["error_of_mean", "error_of_mean_se", "mean_error_norm", "mean_error_n
            "delta", "max_lemma4_z", "bound", "lemma4_error"]  # fmt: skip
 
 
-@dataclass(frozen=True)
-class Cluster:
-    address: str
-    workers: list[subprocess.Popen[bytes]]
-
-
 @pytest.fixture(scope="module")
-def dask_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
-    """A scheduler with two single-threaded workers, each its own process."""
+def scheduler(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The address of a scheduler with two single-threaded workers, each its own process."""
     d = tmp_path_factory.mktemp("dask")
     file = d / "scheduler.json"
     procs = [
@@ -87,16 +80,10 @@ def dask_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
 
         with Client(address, timeout=30) as client:
             client.wait_for_workers(2, timeout=90)
-        yield Cluster(address, procs[1:])
+        yield address
     finally:
         for p in reversed(procs):
             stop(p, grace_s=20)
-
-
-@pytest.fixture(scope="module")
-def scheduler(dask_cluster: Cluster) -> str:
-    """The address of :func:`dask_cluster`'s scheduler."""
-    return dask_cluster.address
 
 
 def _address(file: Path) -> str | None:
@@ -251,32 +238,26 @@ def test_cli_refuses_with_one_line_and_an_unreachable_scheduler_does_not_hang(
 
 
 def test_ctrl_c_keeps_finished_points_and_the_next_run_resumes(
-    tmp_path: Path, dask_cluster: Cluster
+    tmp_path: Path, scheduler: str
 ) -> None:
     """Ctrl-C while points are still to do: the sweep exits 130, keeps the points it finished and
     no half-written one, and the same command runs the rest.  Points are left to do when the
-    signal comes: the workers are frozen (SIGSTOP) as soon as the first point is written, and
-    the 8 points' 16 tasks (10 trials of 10,000 steps each) take the two workers several times
-    as long as the client takes to write one point."""
+    signal comes: it is sent within 5 ms of the first point's directory, and the sweep's 16 tasks
+    (10 trials of 10,000 steps each, about 0.3 s on a warm worker) take the two workers over a
+    second, where the sweep takes its KeyboardInterrupt within 0.1 s (``as_completed`` waits in
+    steps of 0.1 s)."""
     out = tmp_path / "s"
     args = ["sweep", "--grid", "network.drop_prob=0.0,0.1,0.2,0.3,0.4,0.5,0.6,0.7", "--trials",
-            "20", "--steps", "10000", "--scheduler", dask_cluster.address,
-            "--out", str(out)]  # fmt: skip
+            "20", "--steps", "10000", "--scheduler", scheduler, "--out", str(out)]  # fmt: skip
     proc = start(*args)
-    frozen: list[subprocess.Popen[bytes]] = []
     try:
         points = out / "points"
         wait_for(lambda: points.is_dir() and any(not p.name.startswith(".")
                                                  for p in points.iterdir()),
                  180, "a finished point", every=0.005)  # fmt: skip
-        for worker in dask_cluster.workers:
-            worker.send_signal(signal.SIGSTOP)
-            frozen.append(worker)
         proc.send_signal(signal.SIGINT)
         outp, err = proc.communicate(timeout=60)
     finally:
-        for worker in frozen:
-            worker.send_signal(signal.SIGCONT)
         stop(proc)
     assert proc.returncode == 130, err
     assert "more points finished and kept in" in outp, outp
