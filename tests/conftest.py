@@ -63,12 +63,25 @@ def stop(*procs, grace_s: float = 30.0) -> None:
             proc.wait()
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """The suite's processes take SIGINT as a terminal's foreground job does, whatever started
+    the suite: a shell without job control starts a background job with SIGINT ignored, every
+    child inherits that, and Python then raises no KeyboardInterrupt, so a test's Ctrl-C (the
+    sweep's, the dashboard's) would do nothing.  A handler set here is reset to the default in
+    each child at its exec."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 # not DAT_*: the launcher keeps DAT_* settings from its children, and the mark must reach them
 _SESSION_MARK = "TEST_SESSION_OF_DAT_RUNTIME"
 
 
 def _our_processes() -> set[int]:
-    """PIDs of the dat-runtime agent, monitor, router and bench processes this session started.
+    """PIDs of the dat-runtime agent, monitor, router and bench processes and the Rerun web
+    viewers this session started.
 
     Every child inherits the session's mark in its environment, so processes of other sessions on
     the same machine are never counted (nor stopped).
@@ -77,7 +90,7 @@ def _our_processes() -> set[int]:
     import subprocess
 
     out = subprocess.run(
-        ["pgrep", "-f", r"dat_runtime (agent|monitor|router|run)|bench_exchange"],
+        ["pgrep", "-f", r"dat_runtime (agent|monitor|router|run)|bench_exchange|rerun --serve-web"],
         capture_output=True,
         text=True,
     )
