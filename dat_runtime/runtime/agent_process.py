@@ -177,8 +177,7 @@ def agent_main(plan: AgentPlan) -> AgentResult:
         # clock every agent's first step starts at the same instant, with a deadline
         core.prepare(start)
         shim.theta(start)
-        if isinstance(sensor, SimulatedSensor):
-            sensor.prepare(start)
+        sensor.prepare(start)
         if isinstance(clock, Realtime):  # it sleeps until the common epoch
             hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
         result = run_agent(
@@ -367,6 +366,9 @@ class _ExternalFeed:
     def read(self, m: int) -> tuple[float | None, float]:
         self._transport.drain_measurements(self.sensor.offer)
         return self.sensor.read(m)
+
+    def prepare(self, m: int) -> None:
+        """Nothing to make ahead: an external measurement is whatever arrived by step m."""
 
     def advance(self, m: int) -> None:
         pass

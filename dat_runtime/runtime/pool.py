@@ -117,6 +117,7 @@ def pool_main(plan: AgentPlan) -> AgentResult:
             burst=rt.burst and GilbertElliott(**rt.burst),
             start=start,
         )
+        core.prepare(start)  # before the clock, as a single agent's tables (agent_process)
         if isinstance(clock, Realtime):
             hb.waiting(max(0.0, clock.epoch - time.time()) + rt.step_bound_s, "the start time")
         result, links = run_pool(

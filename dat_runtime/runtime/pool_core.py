@@ -152,6 +152,11 @@ class PoolCore:
         ahead = tab[m + 1 - k0 : m + tau - k0].sum(axis=0)
         return tab[max(m - 1, 0) - k0], tab[m - k0], ahead
 
+    def prepare(self, m: int) -> None:
+        """Make step m's predictor inputs now (their table's chunk from m on), so that step m's
+        :meth:`predict` later costs what any step's does; the state is unchanged."""
+        self._v(m)
+
     def predict(self, m: int) -> NDArray[np.float64]:
         """Step m, first half, every row: measure, filter and predict the reference (eq3-4, eq4-4,
         eq4-3), then the state (eq4-2, eq4-3); returns x̂(m+τ|m), shape (K, n) (a buffer of this
