@@ -30,6 +30,9 @@ spec:
           env:
             - name: DAT_LISTEN
               value: tcp/0.0.0.0:7447
+            # Zenoh's own log: errors, such as a session closed because its queue stayed full
+            - name: RUST_LOG
+              value: error
           ports:
             - name: zenoh
               containerPort: 7447
