@@ -3,6 +3,7 @@
     python bench/bench_scale.py            # the whole table (several minutes)
     python bench/bench_scale.py --quick    # fewer steps, fewer cases
     python bench/bench_scale.py --n1000    # only the N = 1,000, K = 250 cases (add --quick)
+    python bench/bench_scale.py --parts    # the parts of a pooled process's step, each alone
 
 Every case is a real ``dat-runtime run`` over Zenoh on a random geometric graph of N agents
 (about 10 neighbours each, n = 10 stages, the paper's drop rate), its agents cut into slices of
@@ -24,6 +25,12 @@ In the same run:
   deadline, from ``summary.json``) and overruns;
 - the monitor at N = 1,000: CPU time per step, resident memory over the run (a quarter, half,
   three quarters, the end), whether it wrote a complete results directory.
+
+``--parts`` runs no ``dat-runtime run``: for each slice of N = 1,000, K = 250 it measures in this
+process, alone, the main thread's CPU per step of each part of a pooled process's step (the
+prediction, the decision, the neighbour rules, the decoding, the telemetry, the K puts, the R
+reads: :func:`step_parts`), and the sum against the bare exchange's own work (the puts and the
+reads).
 
 Targets (issue 16): ≥ 20,000 agent·steps/s at N = 1,000 lockstep, about 10× the 32 single-agent
 processes; ≥ 0.5× the bare pooled exchange; all processes < 1.5 GB resident.  The machine's load
@@ -389,6 +396,142 @@ def bare_pooled(
     return min(r["steps_per_s"] for r in results), [r["cpu_us"] for r in results]
 
 
+# -- one process's step, part by part, alone ----------------------------------------------------
+
+
+def step_parts(n_agents: int = 1000, k: int = 250, steps: int = 2000) -> list[dict[str, float]]:
+    """Main-thread CPU µs per step of each part of a pooled process's step, for each slice of
+    ``run --agents-per-process k``, measured alone in this process (no other process running):
+    ``predict`` and ``decide`` (:class:`PoolCore`, every remote prediction delivered), ``rules``
+    (the neighbour state machine over the R remote neighbours, every message in step: R
+    ``message_decoded``, a tick, the end), ``decode`` (``codec.decode_predictions`` of R
+    payloads), ``telemetry`` (one batch of 50 steps of every hosted agent built, per step),
+    ``puts`` (the K puts of a step, a second session over loopback subscribed to the keys the
+    other slices subscribe to), ``reads`` (R samples taken from FIFO channels, ``try_recv`` and
+    ``to_bytes`` as the pool's collect does)."""
+    import numpy as np
+    import zenoh
+    from threadpoolctl import threadpool_limits
+
+    from dat_runtime.runtime.pool_core import PoolCore
+    from dat_runtime.transport.neighbours import Neighbours
+    from dat_runtime.transport.pooled import telemetry_payloads
+
+    threadpool_limits(1, user_api="blas")
+    params = params_of(geometric(n_agents))
+    hosts = slices(n_agents, k)
+    near = [sorted({j for i in ids for j, _ in params.neighbours(i)} - set(ids)) for ids in hosts]
+    watched = {j for r in near for j in r}  # the agents some other slice subscribes to
+    clock = time.thread_time
+    out = []
+    for p, ids in enumerate(hosts):
+        core = PoolCore(params, list(ids), 3)
+        r_count, n = len(core.remote), params.stages
+        remote = np.random.default_rng(p).random((r_count, n))
+        present = np.ones(r_count, dtype=bool)
+        t = dict.fromkeys(("predict", "decide"), 0.0)
+        for m in range(steps + 50):
+            a = clock()
+            core.predict(m)
+            b = clock()
+            core.decide_and_apply(m, remote, present)
+            if m >= 50:
+                t["predict"] += b - a
+                t["decide"] += clock() - b
+        rules = Neighbours(core.remote, run_id=1, n=n, now=0.0, timeout=5.0)
+        for j in core.remote:
+            rules.token_back(j, 0.0)
+        values = np.zeros(n)
+        a = clock()
+        for m in range(steps):
+            rules.begin(m, m * 0.01)
+            for j in core.remote:
+                rules.message_decoded(j, m, values, m * 0.01)
+            rules.tick(m * 0.01)
+            rules.end()
+        t["rules"] = clock() - a
+        payloads = [codec.encode(codec.Kind.PREDICTION, 1, j, 0, n, values) for j in core.remote]
+        a = clock()
+        for _ in range(steps):
+            codec.decode_predictions(payloads, list(core.remote), run=1, step=0, window=2**62, n=n)
+        t["decode"] = clock() - a
+        batch, links = 50, len(core.link_sender)
+        records = np.zeros((batch, len(ids), n + 2))
+        a = clock()
+        for _ in range(steps // batch):
+            telemetry_payloads(
+                1,
+                list(ids),
+                n,
+                0,
+                records,
+                np.zeros((len(ids), 5)),
+                np.zeros((links, 3)),
+                core.degree,
+            )
+        t["telemetry"] = clock() - a
+        t["puts"], per_read = _puts_and_reads(zenoh, list(ids), watched, steps, n)
+        row = {name: 1e6 * v / steps for name, v in t.items()}
+        row["reads"] = 1e6 * per_read * r_count  # the R remote predictions of a step
+        out.append({"ids": f"{ids[0]}-{ids[-1]}", "remote": r_count} | row)
+    return out
+
+
+def _puts_and_reads(zenoh, ids: list[int], watched: set[int], steps: int, n: int):
+    """(seconds of the ``steps`` × K puts, seconds per sample read) on two sessions over
+    loopback: the publishing one, and one subscribed to the ``watched`` ids among ``ids``."""
+    from dat_runtime.transport.loopback import free_tcp_ports, loopback
+
+    port = free_tcp_ports(1)[0]
+    pub_conf, sub_conf = zenoh.Config(), zenoh.Config()
+    pub_conf.insert_json5("listen/endpoints", json.dumps([loopback(port)]))
+    sub_conf.insert_json5("connect/endpoints", json.dumps([loopback(port)]))
+    for c in (pub_conf, sub_conf):
+        c.insert_json5("scouting/multicast/enabled", "false")
+    a_session = zenoh.open(pub_conf)
+    b_session = zenoh.open(sub_conf)
+    try:
+        block = zenoh.CongestionControl.BLOCK
+        pubs = [
+            a_session.declare_publisher(f"bench/agent/{i}/predicted", congestion_control=block)
+            for i in ids
+        ]
+        subs = [
+            b_session.declare_subscriber(
+                f"bench/agent/{i}/predicted", zenoh.handlers.FifoChannel(1 << 16)
+            )
+            for i in ids
+            if i in watched
+        ]
+        time.sleep(1.0)  # the declarations reach the other session
+        size = WIRE_HEADER + 8 * n
+        data = bytes(size * len(ids))
+        clock = time.thread_time
+        put_s = read_s = 0.0
+        samples = 0
+        for _ in range(steps):
+            a = clock()
+            for r, pub in enumerate(pubs):
+                pub.put(data[r * size : (r + 1) * size])
+            put_s += clock() - a
+            if subs:
+                time.sleep(0.0005)
+                a = clock()
+                for sub in subs:
+                    while (sample := sub.try_recv()) is not None:
+                        sample.payload.to_bytes()
+                        samples += 1
+                read_s += clock() - a
+        for e in [*pubs, *subs]:
+            e.undeclare()
+    finally:
+        a_session.close()
+        b_session.close()
+    return put_s, read_s / max(samples, 1)
+
+
+_PARTS = ("predict", "decide", "rules", "decode", "telemetry", "puts", "reads")
+
 # -- what the wire carries -----------------------------------------------------------------------
 
 
@@ -452,10 +595,28 @@ def main() -> None:
         action="store_true",
         help="only N = 1,000, K = 250: lockstep, its bare exchange, the monitor, realtime",
     )
+    ap.add_argument(
+        "--parts",
+        action="store_true",
+        help="only the parts of a pooled process's step at N = 1,000, K = 250, each alone",
+    )
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         _worker(json.loads(args.worker))
+        return
+    if args.parts:
+        print(f"start: {_load()}", flush=True)
+        for row in step_parts(steps=500 if args.quick else 2000):
+            work = sum(v for name, v in row.items() if name not in ("ids", "remote"))
+            bare = row["puts"] + row["reads"]
+            print(
+                f"agents {row['ids']} (R={row['remote']}): "
+                + " ".join(f"{name} {row[name]:.0f}" for name in _PARTS)
+                + f" µs/step; all {work:.0f}, the bare exchange's (puts, reads) {bare:.0f}: "
+                f"{work / bare:.2f}×  [{_load()}]",
+                flush=True,
+            )
         return
     q = args.quick
     steps_big = 300 if q else 1000
