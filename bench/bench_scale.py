@@ -481,15 +481,11 @@ def _puts_and_reads(zenoh, ids: list[int], watched: set[int], steps: int, n: int
     """(seconds of the ``steps`` × K puts, seconds per sample read) on two sessions over
     loopback: the publishing one, and one subscribed to the ``watched`` ids among ``ids``."""
     from dat_runtime.transport.loopback import free_tcp_ports, loopback
+    from dat_runtime.transport.zenoh_transport import make_config
 
-    port = free_tcp_ports(1)[0]
-    pub_conf, sub_conf = zenoh.Config(), zenoh.Config()
-    pub_conf.insert_json5("listen/endpoints", json.dumps([loopback(port)]))
-    sub_conf.insert_json5("connect/endpoints", json.dumps([loopback(port)]))
-    for c in (pub_conf, sub_conf):
-        c.insert_json5("scouting/multicast/enabled", "false")
-    a_session = zenoh.open(pub_conf)
-    b_session = zenoh.open(sub_conf)
+    where = [loopback(free_tcp_ports(1)[0])]
+    a_session = zenoh.open(make_config(listen=where))  # the runtime's sessions' settings
+    b_session = zenoh.open(make_config(connect=where))
     try:
         block = zenoh.CongestionControl.BLOCK
         pubs = [
